@@ -1,0 +1,138 @@
+"""The `dexwild` command."""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from app.config import RigConfig, load_rig_config
+from app.yamlconfig import ConfigError
+
+REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def _fail(message: str, code: int = 2) -> int:
+    print(f"dexwild: error: {message}", file=sys.stderr)
+    return code
+
+
+def _rig(args: argparse.Namespace) -> RigConfig:
+    return load_rig_config(Path(args.config), Path(args.data_root) if getattr(args, "data_root", None) else None)
+
+
+def _store(args: argparse.Namespace):
+    from recorder.store import EpisodeStore
+
+    if args.data_root:
+        root = Path(args.data_root)
+    elif args.config:
+        root = _rig(args).data_root
+    else:
+        raise ConfigError("give --config <rig.yaml> or --data-root <folder>")
+    if not root.is_dir():
+        raise ConfigError(f"{root}: no such data folder")
+    return EpisodeStore(root)
+
+
+def cmd_record(args: argparse.Namespace) -> int:
+    from app.headless import run_headless
+
+    rig = _rig(args)
+    return run_headless(rig, args.episodes, args.duration, read_stdin=not args.no_stdin)
+
+
+def cmd_episodes(args: argparse.Namespace) -> int:
+    from app.report import episodes_table
+    from recorder.recovery import recover_all
+    from recorder.store import StoreError
+
+    store = _store(args)
+    if args.action == "list":
+        entries = store.episodes(include_trash=args.all)
+        print(json.dumps([e.manifest.__dict__ for e in entries], indent=1) if args.json else episodes_table(entries))
+    elif args.action == "restore":
+        if not args.episode_id:
+            return _fail("episodes restore needs an episode id (see `dexwild episodes list --all`)")
+        try:
+            entry = store.restore(args.episode_id)
+        except StoreError as e:
+            return _fail(str(e), 1)
+        print(f"restored {entry.manifest.episode_id} to {entry.manifest_file.parent}")
+    elif args.action == "recover":
+        for r in recover_all(store):
+            print(f"{r.partial.name}: {r.reason}")
+    return 0
+
+
+def cmd_ctl(args: argparse.Namespace) -> int:
+    from recorder.control import ControlError, send_command
+
+    path = Path(args.socket) if args.socket else _rig(args).recorder.control_socket
+    extra = json.loads(args.args) if args.args else {}
+    try:
+        reply = send_command(path, args.command, **extra)
+    except ControlError as e:
+        return _fail(str(e), 1)
+    print(json.dumps(reply, indent=1, default=str))
+    return 0 if reply.get("ok") else 1
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    from app.demo import run_demo
+
+    return run_demo(Path(args.config), Path(args.data_root), args.episodes, args.duration)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="dexwild", description="DexWild field recorder and tools")
+    p.add_argument("-v", "--verbose", action="store_true", help="log more")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    r = sub.add_parser("record", help="record episodes headless")
+    r.add_argument("--config", required=True, help="rig config (YAML)")
+    r.add_argument("--data-root", help="override the config's data_root")
+    r.add_argument("--episodes", type=int, help="record this many timed episodes, then exit")
+    r.add_argument("--duration", type=float, default=5.0, help="seconds per timed episode (default 5)")
+    r.add_argument("--no-stdin", action="store_true", help="do not read trigger keys from stdin")
+    r.set_defaults(func=cmd_record)
+
+    e = sub.add_parser("episodes", help="list, restore or recover episodes")
+    e.add_argument("action", choices=["list", "restore", "recover"])
+    e.add_argument("episode_id", nargs="?")
+    e.add_argument("--config", help="rig config (its data_root)")
+    e.add_argument("--data-root", help="the data folder")
+    e.add_argument("--all", action="store_true", help="list: include the trash")
+    e.add_argument("--json", action="store_true", help="list: print manifests as JSON")
+    e.set_defaults(func=cmd_episodes)
+
+    c = sub.add_parser("ctl", help="send a command to a running recorder")
+    c.add_argument("command", help="status | start | stop | toggle | delete_last | restore | set_session | quit")
+    c.add_argument("--config", help="rig config (its control socket)")
+    c.add_argument("--socket", help="control socket path")
+    c.add_argument("--args", help='JSON object of arguments, e.g. \'{"episode_id": "..."}\'')
+    c.set_defaults(func=cmd_ctl)
+
+    d = sub.add_parser("demo", help="record simulated episodes and print what was written")
+    d.add_argument("--config", default=str(REPO_CONFIGS / "sim-single.yaml"))
+    d.add_argument("--data-root", default="demo-data")
+    d.add_argument("--episodes", type=int, default=3)
+    d.add_argument("--duration", type=float, default=5.0)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        return _fail(str(e))
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,142 @@
+"""Headless recording: a fixed number of timed episodes, or commands from stdin keys, the control
+socket and (optionally) the keyboard, until quit."""
+from __future__ import annotations
+
+import os
+import selectors
+import signal
+import sys
+import termios
+import threading
+import time
+import tty
+from typing import Callable, TextIO
+
+from app.config import RigConfig
+from app.wiring import build_recorder
+from recorder.control import ControlServer, perform
+from recorder.recorder import CommandRefused, Recorder
+from recorder.triggers import TriggerMap
+
+_CHAR_KEYS = {" ": "space", "\n": "enter", "\r": "enter", "\t": "tab", "\x1b": "esc"}
+
+
+class StdinKeys:
+    """Reads key presses from stdin (single characters; a terminal is put in cbreak mode)."""
+
+    def __init__(self, on_key: Callable[[str], None], stream: TextIO = sys.stdin) -> None:
+        self._on_key = on_key
+        self._fd = stream.fileno()
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="stdin-keys", daemon=True)
+        self._saved = None
+
+    def start(self) -> None:
+        if os.isatty(self._fd):
+            self._saved = termios.tcgetattr(self._fd)
+            tty.setcbreak(self._fd)
+        self._thread.start()
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._thread.join(1.0)
+        if self._saved is not None:
+            termios.tcsetattr(self._fd, termios.TCSADRAIN, self._saved)
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self._fd, selectors.EVENT_READ)
+        while not self._stop.is_set():
+            if not sel.select(timeout=0.1):
+                continue
+            data = os.read(self._fd, 64)
+            if not data:  # EOF: nothing more will come from stdin
+                return
+            for ch in data.decode(errors="replace"):
+                self._on_key(_CHAR_KEYS.get(ch, ch))
+
+
+def wait_until_ready(recorder: Recorder, timeout_s: float) -> bool:
+    """Wait until every device delivers (so the first episode does not miss its first second)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if all(d.state == "ok" for d in recorder.status().devices):
+            return True
+        time.sleep(0.05)
+    return False
+
+
+def run_headless(
+    rig: RigConfig,
+    episodes: int | None = None,
+    duration_s: float = 5.0,
+    read_stdin: bool = True,
+    out: Callable[[str], None] = print,
+) -> int:
+    """Record; returns the process exit code (0 ok, 1 a command was refused in timed mode)."""
+    recorder = build_recorder(rig)
+    quit_event = threading.Event()
+
+    def dispatch(action: str) -> None:
+        if action == "quit":
+            quit_event.set()
+            return
+        try:
+            result = perform(recorder, action)
+            out(f"{action}: {result}")
+        except CommandRefused as e:
+            out(f"{action} refused: {e}")
+
+    triggers = TriggerMap(rig.triggers.keys, rig.triggers.debounce_ms / 1000.0, dispatch)
+    for r in recorder.open():
+        out(f"recovered {r.partial.name}: {r.reason}")
+    server = ControlServer(rig.recorder.control_socket, recorder, quit_event.set)
+    extras: list = []
+    code = 0
+    try:
+        server.start()
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: quit_event.set())
+        if read_stdin and sys.stdin is not None and not sys.stdin.closed:
+            extras.append(StdinKeys(triggers.press))
+        if rig.triggers.keyboard:
+            from devices.keyboard import KeyboardTrigger
+
+            extras.append(KeyboardTrigger(triggers.press))
+        for e in extras:
+            e.start()
+        if not wait_until_ready(recorder, 10.0):
+            bad = [f"{d.name} ({d.state}{': ' + d.last_error if d.last_error else ''})" for d in recorder.status().devices if d.state != "ok"]
+            out("warning: not every device is delivering: " + ", ".join(bad))
+        out(f"ready: session {recorder.session}, control socket {rig.recorder.control_socket}")
+        if episodes:
+            for _ in range(episodes):
+                if quit_event.is_set():
+                    break
+                try:
+                    episode_id = recorder.start()
+                except CommandRefused as e:
+                    out(f"start refused: {e}")
+                    code = 1
+                    break
+                out(f"recording {episode_id}")
+                quit_event.wait(duration_s)
+                if recorder.status().state == "recording":
+                    s = recorder.stop()
+                    out(f"stopped {s.episode_id}: {s.duration_s:.2f} s, {s.drops} drops")
+                else:
+                    out(f"recording ended: {recorder.status().message}")
+                    code = 1
+                    break
+        else:
+            quit_event.wait()
+    finally:
+        for e in extras:
+            e.stop()
+        if recorder.status().state == "recording":
+            s = recorder.stop()
+            out(f"stopped {s.episode_id}: {s.duration_s:.2f} s, {s.drops} drops")
+        server.stop()
+        recorder.close()
+    return code

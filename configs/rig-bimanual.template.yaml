@@ -1,0 +1,91 @@
+# Real bimanual DexWild rig: two gloves, four palm cameras, one tracking camera watching both wrist
+# cubes. Copy to rig.yaml and replace every REPLACE-ME. Fields not listed here take the defaults
+# documented in rig-single.template.yaml (disk, triggers, recorder).
+
+rig:
+  id: rig-02              # unique per recording machine; goes into every episode id ([A-Za-z0-9_-])
+  embodiment: human
+
+# `~` is expanded; a relative path is relative to this file's folder. Use a local disk.
+data_root: ~/dexwild-data
+
+session:                  # the first entry of each list is the default choice
+  collectors: [collector1]
+  locations: [Cafeteria]
+  tasks: [pour]
+
+episodes_target_per_location: 100
+
+triggers:
+  debounce_ms: 300        # presenter clicker: page_down starts/stops, page_up deletes the last episode
+  keyboard: false         # true: also listen to the keyboard through pynput
+
+devices:
+  # Palm cameras (MJPG): stable ports from `ls -l /dev/v4l/by-id/`. rotation: how each is mounted.
+  - kind: palm_camera
+    name: left_palm_thumb
+    simulated: false
+    side: left
+    role: thumb
+    port: /dev/v4l/by-id/usb-REPLACE-ME-left-thumb-video-index0
+    resolution: [320, 240]
+    fps: 60
+    rotation: 180
+  - kind: palm_camera
+    name: left_palm_pinky
+    simulated: false
+    side: left
+    role: pinky
+    port: /dev/v4l/by-id/usb-REPLACE-ME-left-pinky-video-index0
+    resolution: [320, 240]
+    fps: 60
+    rotation: 0
+  - kind: palm_camera
+    name: right_palm_thumb
+    simulated: false
+    side: right
+    role: thumb
+    port: /dev/v4l/by-id/usb-REPLACE-ME-right-thumb-video-index0
+    resolution: [320, 240]
+    fps: 60
+    rotation: 180
+  - kind: palm_camera
+    name: right_palm_pinky
+    simulated: false
+    side: right
+    role: pinky
+    port: /dev/v4l/by-id/usb-REPLACE-ME-right-pinky-video-index0
+    resolution: [320, 240]
+    fps: 60
+    rotation: 0
+
+  # Gloves: bridge serial port (`ls -l /dev/serial/by-id/`) and each glove's serial number.
+  - kind: glove
+    name: left_glove
+    simulated: false
+    side: left
+    port: /dev/serial/by-id/usb-REPLACE-ME-left-if00
+    serial: REPLACE-ME-LEFT
+    fps: 120
+  - kind: glove
+    name: right_glove
+    simulated: false
+    side: right
+    port: /dev/serial/by-id/usb-REPLACE-ME-right-if00
+    serial: REPLACE-ME-RIGHT
+    fps: 120
+
+  # Tracking camera: calibrated intrinsics at this resolution are REQUIRED (stored in every episode).
+  - kind: tracking_camera
+    name: tracking
+    simulated: false
+    port: /dev/v4l/by-id/usb-REPLACE-ME-tracking-video-index0
+    serial: REPLACE-ME
+    resolution: [1280, 720]
+    fps: 60
+    intrinsics:
+      fx: 900.0           # REPLACE-ME: focal length x (pixels)
+      fy: 900.0           # REPLACE-ME: focal length y
+      cx: 640.0           # REPLACE-ME: principal point x
+      cy: 360.0           # REPLACE-ME: principal point y
+      distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # REPLACE-ME: OpenCV k1, k2, p1, p2, k3

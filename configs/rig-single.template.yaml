@@ -1,0 +1,93 @@
+# Real single-hand (right) DexWild rig. Copy to rig.yaml, replace every REPLACE-ME, then check it
+# loads (`dexwild` refuses to start with a config error, naming file, line and field).
+
+rig:
+  id: rig-01              # unique per recording machine; goes into every episode id ([A-Za-z0-9_-])
+  embodiment: human       # human (glove + palm cams + tracking camera) or robot (teleoperated robot)
+
+# Where episodes are written, one folder per session. `~` is expanded; a relative path is
+# relative to this file's folder. Use a local disk, not a network share.
+data_root: ~/dexwild-data
+
+session:                  # what the collector picks at session start; the first entry is the default
+  collectors: [collector1]            # people who record
+  locations: [Cafeteria]              # environments (aim for many different ones)
+  tasks: [spray_bottle]               # task names; the training configs select episodes by them
+
+episodes_target_per_location: 100     # the GUI shows progress towards this per location
+
+disk:
+  min_free_gb_to_start: 2.0           # refuse to start an episode with less free space (GB)
+  min_free_gb_while_recording: 1.0    # stop the running episode below this (GB); <= the above
+
+triggers:
+  debounce_ms: 300                    # ignore presses closer than this (clicker bounce, double press)
+  keyboard: false                     # true: also listen to the keyboard through pynput (needs a desktop)
+  keys:                               # pynput key names or single characters -> action
+    page_down: toggle                 # presenter clicker: start / stop an episode
+    page_up: delete_last              # presenter clicker: discard the last episode
+    space: toggle
+    enter: toggle
+    d: delete_last
+    q: quit                           # actions: toggle, start, stop, delete_last, quit
+
+recorder:
+  queue_seconds: 2.0                  # per-device buffer before samples are dropped (and counted)
+  chunk_seconds: 0.25                 # MCAP chunk length; chunk + fsync must be <= 1 s
+  fsync_seconds: 0.5                  # flush to disk this often (bounds loss on power failure)
+  compression: none                   # none, lz4 or zstd (JPEG frames do not compress further)
+  # control_socket: /run/dexwild/control.sock   # default: <data_root>/control.sock
+
+devices:
+  # Palm cameras: MJPG over USB. Find stable ports with `ls -l /dev/v4l/by-id/` (never /dev/videoN,
+  # which changes between boots). Mount rotation is recorded; frames are stored as delivered.
+  - kind: palm_camera
+    name: right_palm_thumb            # unique device name
+    simulated: false                  # true: use the simulated twin instead of the hardware
+    side: right                       # left or right
+    role: thumb                       # thumb or pinky
+    port: /dev/v4l/by-id/usb-REPLACE-ME-thumb-video-index0
+    resolution: [320, 240]            # width, height the camera delivers
+    fps: 60
+    rotation: 180                     # 0, 90, 180 or 270: how the camera is mounted
+    latency_ms: 30                    # capture-to-receipt delay (the camera gives no timestamps)
+  - kind: palm_camera
+    name: right_palm_pinky
+    simulated: false
+    side: right
+    role: pinky
+    port: /dev/v4l/by-id/usb-REPLACE-ME-pinky-video-index0
+    resolution: [320, 240]
+    fps: 60
+    rotation: 0
+    latency_ms: 30
+
+  # Glove: the bridge's serial port (`ls -l /dev/serial/by-id/`) and the glove's serial number
+  # (printed inside the cuff and shown by the vendor's tool).
+  - kind: glove
+    name: right_glove
+    simulated: false
+    side: right
+    port: /dev/serial/by-id/usb-REPLACE-ME-if00
+    serial: REPLACE-ME
+    baudrate: 921600
+    fps: 120                          # skeleton rate (60-120 Hz)
+    latency_ms: 5
+
+  # Tracking camera: watches the wrist cube. Intrinsics are REQUIRED for a real camera: calibrate it
+  # at this resolution (e.g. OpenCV chessboard) and copy the result; they are stored in every episode.
+  - kind: tracking_camera
+    name: tracking
+    simulated: false
+    port: /dev/v4l/by-id/usb-REPLACE-ME-tracking-video-index0
+    serial: REPLACE-ME                # camera serial, recorded for traceability
+    resolution: [1280, 720]
+    fps: 60
+    rotation: 0
+    latency_ms: 40
+    intrinsics:                       # pixels, at the resolution above
+      fx: 900.0                       # REPLACE-ME: focal length x
+      fy: 900.0                       # REPLACE-ME: focal length y
+      cx: 640.0                       # REPLACE-ME: principal point x
+      cy: 360.0                       # REPLACE-ME: principal point y
+      distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # REPLACE-ME: OpenCV k1, k2, p1, p2, k3

@@ -1,0 +1,100 @@
+"""Configuration dataclasses, one per device kind (validated from the rig YAML by app.config)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+Side = Literal["left", "right"]
+
+
+@dataclass(kw_only=True)
+class DeviceConfig:
+    """Fields every device has. `simulated: true` selects the simulated twin."""
+
+    name: str
+    simulated: bool = False
+    fps: float
+    latency_ms: float = 0.0
+
+
+@dataclass(kw_only=True)
+class PalmCameraConfig(DeviceConfig):
+    """A palm camera delivering MJPG (two per hand: thumb and pinky)."""
+
+    kind: Literal["palm_camera"] = "palm_camera"
+    side: Side
+    role: Literal["thumb", "pinky"]
+    port: str | None = None  # e.g. /dev/v4l/by-id/...; None for simulated
+    resolution: tuple[int, int] = (320, 240)
+    fps: float = 60.0
+    rotation: Literal[0, 90, 180, 270] = 0  # how the camera is mounted; frames are stored as delivered
+    jpeg_quality: int = 85  # simulated twin only (a real MJPG camera encodes itself)
+    latency_ms: float = 30.0
+
+
+@dataclass(kw_only=True)
+class GloveConfig(DeviceConfig):
+    """A motion-capture glove streaming the 25-node raw skeleton (see devices.skeleton)."""
+
+    kind: Literal["glove"] = "glove"
+    side: Side
+    port: str | None = None  # serial port of the glove bridge
+    serial: str | None = None  # the glove's serial number
+    baudrate: int = 921600
+    fps: float = 120.0
+    latency_ms: float = 5.0
+
+
+@dataclass(kw_only=True)
+class IntrinsicsConfig:
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    distortion: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0, 0.0])
+
+
+@dataclass(kw_only=True)
+class TrackingCameraConfig(DeviceConfig):
+    """The camera that watches the wrist cube(s)."""
+
+    kind: Literal["tracking_camera"] = "tracking_camera"
+    port: str | None = None
+    serial: str | None = None
+    resolution: tuple[int, int] = (1280, 720)
+    fps: float = 60.0
+    rotation: Literal[0, 90, 180, 270] = 0
+    jpeg_quality: int = 90  # simulated twin only
+    intrinsics: IntrinsicsConfig | None = None  # None: simulated default (fx = fy = 0.7 * width)
+    latency_ms: float = 40.0
+
+
+@dataclass(kw_only=True)
+class RobotConfig(DeviceConfig):
+    """Arm end-effector pose and hand joints of a teleoperated robot (embodiment `robot`)."""
+
+    kind: Literal["robot"] = "robot"
+    side: Side
+    hand: Literal["leap_v1", "leap_v2"] = "leap_v2"
+    address: str | None = None  # where the robot's state stream is served
+    fps: float = 30.0
+    latency_ms: float = 10.0
+
+
+AnyDeviceConfig = PalmCameraConfig | GloveConfig | TrackingCameraConfig | RobotConfig
+DEVICE_KINDS: dict[str, type] = {
+    "palm_camera": PalmCameraConfig,
+    "glove": GloveConfig,
+    "tracking_camera": TrackingCameraConfig,
+    "robot": RobotConfig,
+}
+
+
+@dataclass(kw_only=True)
+class SimulationConfig:
+    """How the simulated twins behave (ignored by real devices)."""
+
+    seed: int = 0
+    occlusion_share: float = 0.08  # share of time the wrist cube is hidden behind an occluder
+    out_of_view_share: float = 0.03  # share of time the wrist leaves the tracking camera's view
+    pacing: Literal["realtime", "fast"] = "realtime"

@@ -1,0 +1,122 @@
+"""One thread per device: open, read, hand readings on, reconnect on failure, measure health."""
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable
+
+from devices.base import Device, DeviceError, Reading
+
+log = logging.getLogger(__name__)
+
+# A device with no sample for this many frame periods (and at least 0.5 s) is "stale".
+STALE_PERIODS = 5
+
+
+@dataclass(frozen=True)
+class DeviceHealth:
+    name: str
+    state: str  # ok | stale | disconnected
+    connected: bool
+    expected_hz: float
+    rate_hz: float  # measured over the last second
+    last_sample_age_s: float | None
+    errors: int
+    last_error: str
+    drops: int = 0  # filled in by the recorder (its queues drop, not the device)
+
+
+Sink = Callable[[Device, Reading, int], None]
+
+
+class DeviceRunner:
+    """Owns the thread that drives one device. `sink(device, reading, receipt_mono_ns)` must not block."""
+
+    def __init__(self, device: Device, sink: Sink, reconnect_s: float = 1.0) -> None:
+        self.device = device
+        self._sink = sink
+        self._reconnect_s = reconnect_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name=f"device-{device.name}", daemon=True)
+        self._connected = False
+        self._errors = 0
+        self._last_error = ""
+        self._last_ns: int | None = None
+        self._times: deque[int] = deque(maxlen=max(8, int(device.expected_rate_hz * 2) + 8))
+        self.native_id: int | None = None  # for per-thread CPU accounting in benchmarks
+
+    def start(self) -> None:
+        self._thread.start()
+
+    def stop(self, timeout: float = 2.0) -> None:
+        self._stop.set()
+        self._thread.join(timeout)
+        if self._thread.is_alive():
+            log.warning("device %s did not stop within %.1f s", self.device.name, timeout)
+
+    def _fail(self, err: Exception) -> None:
+        self._connected = False
+        self._errors += 1
+        self._last_error = str(err) or type(err).__name__
+        try:
+            self.device.close()
+        except Exception:  # closing a broken device may fail too; the error above is what matters
+            pass
+
+    def _run(self) -> None:
+        self.native_id = threading.get_native_id()
+        while not self._stop.is_set():
+            try:
+                self.device.open()
+                self._connected = True
+                while not self._stop.is_set():
+                    readings = self.device.read()
+                    now = time.monotonic_ns()
+                    if readings:
+                        self._last_ns = now
+                        self._times.append(now)
+                    for r in readings:
+                        self._sink(self.device, r, now)
+            except DeviceError as e:
+                self._fail(e)
+            except Exception as e:  # a bug in an adapter must not kill the recorder
+                log.exception("device %s failed", self.device.name)
+                self._fail(e)
+            else:
+                break
+            self._stop.wait(self._reconnect_s)
+        try:
+            self.device.close()
+        except Exception:
+            pass
+        self._connected = False
+
+    def health(self) -> DeviceHealth:
+        now = time.monotonic_ns()
+        expected = self.device.expected_rate_hz
+        times = list(self._times)
+        recent = [t for t in times if now - t <= 1_000_000_000]
+        rate = float(len(recent))
+        if len(recent) >= 2 and now - recent[0] < 900_000_000:
+            rate = (len(recent) - 1) / ((recent[-1] - recent[0]) / 1e9)
+        age = (now - self._last_ns) / 1e9 if self._last_ns is not None else None
+        stale_after = max(0.5, STALE_PERIODS / expected) if expected > 0 else 2.0
+        if not self._connected:
+            state = "disconnected"
+        elif age is None or age > stale_after:
+            state = "stale"
+        else:
+            state = "ok"
+        return DeviceHealth(
+            name=self.device.name,
+            state=state,
+            connected=self._connected,
+            expected_hz=expected,
+            rate_hz=round(rate, 2),
+            last_sample_age_s=None if age is None else round(age, 3),
+            errors=self._errors,
+            last_error=self._last_error,
+        )

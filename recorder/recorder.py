@@ -1,0 +1,380 @@
+"""The recorder: device runners -> message cache -> writer thread -> episode files.
+
+Commands (start, stop, delete last, restore) may come from any thread (triggers, stdin, the control
+socket, the GUI). Starting and stopping are executed by the writer thread itself, in order with the
+data, so the file is only ever touched by one thread. Between episodes there is no work left to do:
+the sha256 is computed while writing and the index is small, so stop -> ready is milliseconds.
+"""
+from __future__ import annotations
+
+import logging
+import queue
+import threading
+import time
+from concurrent.futures import Future
+from dataclasses import asdict, dataclass, field
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any, Callable
+
+from devices.base import Device, Reading
+from devices.runner import DeviceHealth, DeviceRunner
+from recorder.cache import MessageCache, Stamped
+from recorder.clock import Clock
+from recorder.episode import finish_episode
+from recorder.format.manifest import STATUS_COMPLETE
+from recorder.format.metadata import EpisodeMeta
+from recorder.format.writer import EpisodeFileWriter
+from recorder.recovery import RecoveryResult, recover_all
+from recorder.store import PARTIAL_SUFFIX, EpisodeStore, StoreError
+
+log = logging.getLogger(__name__)
+SOFTWARE = "dexwild 0.1.0"
+
+
+class CommandRefused(RuntimeError):
+    """A command cannot be carried out now; str() is the reason, for the collector to read."""
+
+
+@dataclass(kw_only=True)
+class RecorderSettings:
+    data_root: Path
+    rig_id: str
+    embodiment: str  # human | robot
+    sides: tuple[str, ...]
+    collector: str
+    location: str
+    task: str
+    episodes_target: int = 100
+    min_free_gb_to_start: float = 2.0
+    min_free_gb_while_recording: float = 1.0
+    queue_seconds: float = 2.0
+    chunk_seconds: float = 0.25
+    fsync_seconds: float = 0.5
+    compression: str = "none"
+    device_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> kind, side, fps, ...
+
+
+@dataclass(frozen=True)
+class EpisodeSummary:
+    episode_id: str
+    file: str
+    duration_s: float
+    status: str
+    drops: int
+    stop_reason: str = ""
+
+
+@dataclass(frozen=True)
+class RecorderStatus:
+    state: str  # idle | recording
+    episode_id: str | None
+    elapsed_s: float
+    collector: str
+    location: str
+    task: str
+    count_at_location: int
+    episodes_target: int
+    free_gb: float
+    devices: list[DeviceHealth]
+    last_episode: EpisodeSummary | None
+    message: str  # the latest refusal or error, in plain words ("" when none)
+    recovered: list[str]
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+@dataclass
+class _Active:
+    episode_id: str
+    partial: Path
+    writer: EpisodeFileWriter
+    meta: EpisodeMeta
+    start_ns: int
+    stop_ns: int | None = None
+
+
+class Recorder:
+    def __init__(self, settings: RecorderSettings, devices: list[Device], clock: Clock | None = None) -> None:
+        self.settings = settings
+        self.clock = clock or Clock()
+        self.store = EpisodeStore(settings.data_root)
+        self._devices = devices
+        self._cache = MessageCache()
+        for d in devices:
+            self._cache.add_source(d.name, int(max(d.expected_rate_hz, 1.0) * settings.queue_seconds) + 4)
+        self._runners = [DeviceRunner(d, self._on_reading) for d in devices]
+        self._requests: queue.Queue[tuple[Callable[[], Any], Future]] = queue.Queue()
+        self._writer_thread = threading.Thread(target=self._writer_loop, name="recorder-writer", daemon=True)
+        self._quit = threading.Event()
+        self._latched: dict[str, Stamped] = {}
+        self._latest: dict[str, Stamped] = {}
+        self._window: tuple[int, int | None] | None = None  # (start, stop) log-time window being recorded
+        self._episode: _Active | None = None
+        self._session = f"{settings.rig_id}-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
+        self._seq = 0
+        self._session_episodes: list[str] = []
+        self._last: EpisodeSummary | None = None
+        self._message = ""
+        self._recovered: list[RecoveryResult] = []
+        self._count = 0
+        self._free_gb = 0.0
+        self.writer_native_id: int | None = None
+        self.stop_ready_s: list[float] = []  # stop command -> ready, per episode (for benchmarks)
+
+    # ---- lifecycle -------------------------------------------------------------------------
+    def open(self) -> list[RecoveryResult]:
+        """Recover leftovers of a crash, then start devices and the writer. Returns what was recovered."""
+        self._recovered = recover_all(self.store, self.settings.compression)
+        for r in self._recovered:
+            log.warning("%s: %s", r.partial.name, r.reason)
+        self._count = self.store.count_at(self.settings.location)
+        self._free_gb = self.store.free_gb()
+        self._writer_thread.start()
+        for r in self._runners:
+            r.start()
+        return self._recovered
+
+    def close(self) -> None:
+        if self._episode is not None:
+            try:
+                self.stop()
+            except CommandRefused:
+                pass
+        for r in self._runners:
+            r.stop()
+        self._quit.set()
+        self._writer_thread.join(5.0)
+
+    def __enter__(self) -> Recorder:
+        self.open()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def runners(self) -> list[DeviceRunner]:
+        return self._runners
+
+    @property
+    def session(self) -> str:
+        return self._session
+
+    # ---- device threads --------------------------------------------------------------------
+    def _on_reading(self, device: Device, reading: Reading, receipt_mono_ns: int) -> None:
+        log_ns, pub_ns = self.clock.stamp(receipt_mono_ns, reading.capture_mono_ns, device.latency_ns)
+        item = Stamped(reading.topic, reading.payload, log_ns, pub_ns)
+        if reading.latched:
+            self._latched[reading.topic] = item
+        self._latest[reading.topic] = item
+        window = self._window
+        if window is not None and log_ns >= window[0] and (window[1] is None or log_ns <= window[1]):
+            self._cache.put(device.name, item)
+
+    def latest(self, topic: str) -> Stamped | None:
+        """The newest reading of a topic, recorded or not (for previews and live tracking)."""
+        return self._latest.get(topic)
+
+    # ---- commands (any thread) -------------------------------------------------------------
+    def _call(self, fn: Callable[[], Any], timeout: float = 10.0) -> Any:
+        if not self._writer_thread.is_alive():
+            raise CommandRefused("the recorder is not running")
+        fut: Future = Future()
+        self._requests.put((fn, fut))
+        try:
+            return fut.result(timeout)
+        except CommandRefused as e:
+            self._message = str(e)
+            raise
+
+    def start(self) -> str:
+        """Start an episode; returns its id. Raises CommandRefused with the reason."""
+        return self._call(self._do_start)
+
+    def stop(self) -> EpisodeSummary:
+        t0 = time.monotonic()
+        ep = self._episode
+        if ep is not None and ep.stop_ns is None:
+            ep.stop_ns = self.clock.now_unix_ns()
+            self._window = (ep.start_ns, ep.stop_ns)
+        summary = self._call(lambda: self._do_stop(""))
+        self.stop_ready_s.append(time.monotonic() - t0)
+        return summary
+
+    def toggle(self) -> str:
+        if self._episode is None:
+            return f"started {self.start()}"
+        return f"stopped {self.stop().episode_id}"
+
+    def delete_last(self) -> str:
+        """Move the last episode of this session to the trash; returns its id."""
+        return self._call(self._do_delete_last)
+
+    def restore(self, episode_id: str) -> str:
+        return self._call(lambda: self._do_restore(episode_id))
+
+    def set_session(self, collector: str, location: str, task: str) -> None:
+        def apply() -> None:
+            if self._episode is not None:
+                raise CommandRefused("stop the episode before changing collector, location or task")
+            self.settings.collector, self.settings.location, self.settings.task = collector, location, task
+            self._count = self.store.count_at(location)
+
+        self._call(apply)
+
+    def status(self) -> RecorderStatus:
+        ep = self._episode
+        drops = self._cache.drops_by_source()
+        devices = []
+        for r in self._runners:
+            h = r.health()
+            devices.append(DeviceHealth(**{**asdict(h), "drops": drops.get(h.name, 0)}))
+        return RecorderStatus(
+            state="recording" if ep is not None else "idle",
+            episode_id=ep.episode_id if ep else None,
+            elapsed_s=round((self.clock.now_unix_ns() - ep.start_ns) / 1e9, 3) if ep else 0.0,
+            collector=self.settings.collector,
+            location=self.settings.location,
+            task=self.settings.task,
+            count_at_location=self._count,
+            episodes_target=self.settings.episodes_target,
+            free_gb=round(self._free_gb, 2),
+            devices=devices,
+            last_episode=self._last,
+            message=self._message,
+            recovered=[r.reason for r in self._recovered],
+        )
+
+    # ---- writer thread ---------------------------------------------------------------------
+    def _writer_loop(self) -> None:
+        self.writer_native_id = threading.get_native_id()
+        next_disk_check = 0.0
+        while not (self._quit.is_set() and self._requests.empty()):
+            self._serve_requests()
+            batch = self._cache.take_all(timeout=0.02)
+            ep = self._episode
+            if ep is None:
+                continue
+            try:
+                self._write(ep, batch)
+                ep.writer.tick()
+            except OSError as e:  # disk full or gone: keep what is on disk for recovery
+                self._abandon(ep, f"writing failed ({e.strerror or e}); the episode will be recovered at the next start")
+                continue
+            now = time.monotonic()
+            if now >= next_disk_check:
+                next_disk_check = now + 1.0
+                self._free_gb = self.store.free_gb()
+                if self._free_gb < self.settings.min_free_gb_while_recording:
+                    self._message = (
+                        f"disk low: {self._free_gb:.2f} GB free (minimum {self.settings.min_free_gb_while_recording} GB "
+                        "while recording); the episode was finished and recording stopped"
+                    )
+                    ep.stop_ns = self.clock.now_unix_ns()
+                    self._window = (ep.start_ns, ep.stop_ns)
+                    self._do_stop("disk low")
+
+    def _serve_requests(self) -> None:
+        while True:
+            try:
+                fn, fut = self._requests.get_nowait()
+            except queue.Empty:
+                return
+            try:
+                fut.set_result(fn())
+            except Exception as e:
+                fut.set_exception(e)
+
+    def _write(self, ep: _Active, batch: list[Stamped]) -> None:
+        stop = ep.stop_ns
+        for item in batch:
+            if item.log_time_ns >= ep.start_ns and (stop is None or item.log_time_ns <= stop):
+                ep.writer.write(item.topic, item.payload, item.log_time_ns, item.publish_time_ns)
+        for topic, n in self._cache.take_drops().items():
+            ep.writer.count_drops(topic, n)
+
+    def _abandon(self, ep: _Active, message: str) -> None:
+        ep.writer.abandon()
+        self._window = None
+        self._episode = None
+        self._message = message
+        log.error("%s: %s", ep.episode_id, message)
+
+    def _do_start(self) -> str:
+        if self._episode is not None:
+            raise CommandRefused(f"already recording {self._episode.episode_id}")
+        self._free_gb = self.store.free_gb()
+        need = self.settings.min_free_gb_to_start
+        if self._free_gb < need:
+            raise CommandRefused(f"disk low: {self._free_gb:.2f} GB free, {need} GB needed to start an episode")
+        self._seq += 1
+        s = self.settings
+        episode_id = f"{self._session}-{self._seq:03d}"
+        partial = self.store.session_dir(self._session) / (episode_id + PARTIAL_SUFFIX)
+        start_ns = self.clock.now_unix_ns()
+        meta = EpisodeMeta(
+            episode_id=episode_id, embodiment=s.embodiment, sides=tuple(s.sides), task=s.task,
+            collector=s.collector, location=s.location, rig_id=s.rig_id, session=self._session,
+            software=SOFTWARE, clock_offset_ns=self.clock.offset_ns, start_unix_ns=start_ns,
+            devices=s.device_info,
+        )
+        try:
+            writer = EpisodeFileWriter(partial, meta, s.compression, s.chunk_seconds, s.fsync_seconds)
+            for item in list(self._latched.values()):  # intrinsics etc. travel in every episode
+                writer.write(item.topic, item.payload, start_ns, item.publish_time_ns)
+        except OSError as e:
+            raise CommandRefused(f"cannot create the episode file: {e.strerror or e}") from None
+        self._episode = _Active(episode_id, partial, writer, meta, start_ns)
+        self._window = (start_ns, None)
+        self._message = ""
+        return episode_id
+
+    def _do_stop(self, reason: str) -> EpisodeSummary:
+        ep = self._episode
+        if ep is None:
+            raise CommandRefused("not recording")
+        stop_ns = ep.stop_ns or self.clock.now_unix_ns()
+        ep.stop_ns = stop_ns
+        self._window = (ep.start_ns, stop_ns)
+        time.sleep(0.002)  # let a reading stamped just before the stop reach the queue
+        try:
+            self._write(ep, self._cache.take_all(timeout=0))
+            manifest = finish_episode(ep.writer, ep.partial, ep.start_ns, stop_ns, STATUS_COMPLETE, reason)
+        except OSError as e:
+            self._abandon(ep, f"finishing the episode failed ({e.strerror or e}); it will be recovered at the next start")
+            raise CommandRefused(self._message) from None
+        self._window = None
+        self._episode = None
+        self._session_episodes.append(ep.episode_id)
+        if ep.meta.location == self.settings.location:
+            self._count += 1
+        self._last = EpisodeSummary(ep.episode_id, manifest.file, manifest.duration_s, STATUS_COMPLETE, manifest.drops, reason)
+        return self._last
+
+    def _do_delete_last(self) -> str:
+        if self._episode is not None:
+            raise CommandRefused("stop the episode before deleting")
+        if not self._session_episodes:
+            raise CommandRefused("no episode recorded in this session to delete")
+        episode_id = self._session_episodes[-1]
+        try:
+            entry = self.store.trash(episode_id)
+        except StoreError as e:
+            raise CommandRefused(str(e)) from None
+        self._session_episodes.pop()
+        if entry.manifest.meta.get("location") == self.settings.location:
+            self._count -= 1
+        return episode_id
+
+    def _do_restore(self, episode_id: str) -> str:
+        try:
+            entry = self.store.restore(episode_id)
+        except StoreError as e:
+            raise CommandRefused(str(e)) from None
+        if entry.manifest.meta.get("location") == self.settings.location:
+            self._count += 1
+        if entry.manifest.meta.get("session") == self._session:
+            self._session_episodes.append(episode_id)
+        return episode_id

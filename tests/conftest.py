@@ -1,0 +1,50 @@
+"""Shared helpers: real episode files, read back with the official mcap reader."""
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
+
+REPO = Path(__file__).resolve().parent.parent
+CONFIGS = REPO / "configs"
+SHARED = REPO.parent / "shared"
+
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+
+def official_messages(path: Path):
+    """(topic, log_time, publish_time, decoded) via the official mcap reader, in file order.
+
+    Protobuf messages are decoded by mcap-protobuf-support's decoder, JSON ones with json.loads."""
+    factory = DecoderFactory()
+    decoders: dict[int, object] = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages(log_time_order=False):
+            if channel.message_encoding == "json":
+                decoded = json.loads(message.data)
+            else:
+                if channel.id not in decoders:
+                    decoders[channel.id] = factory.decoder_for(channel.message_encoding, schema)
+                decoded = decoders[channel.id](message.data)
+            yield channel.topic, message.log_time, message.publish_time, decoded
+
+
+def official_summary(path: Path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    counts = summary.statistics.channel_message_counts
+    topics = {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+    return topics, metadata, summary
+
+
+@pytest.fixture
+def rng() -> np.random.Generator:
+    return np.random.default_rng(1234)

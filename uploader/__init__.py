@@ -1,0 +1,1 @@
+"""Device-side durable upload queue and resumable client (to come)."""
