@@ -13,9 +13,11 @@ import tty
 from typing import Callable, TextIO
 
 from app.config import RigConfig
-from app.wiring import build_recorder
+from app.wiring import build_devices, build_recorder, recorder_settings
+from app.yamlconfig import ConfigError
 from recorder.control import ControlServer, perform
 from recorder.recorder import CommandRefused, Recorder
+from recorder.simulate import simulate_episodes
 from recorder.triggers import TriggerMap
 
 _CHAR_KEYS = {" ": "space", "\n": "enter", "\r": "enter", "\t": "tab", "\x1b": "esc"}
@@ -74,6 +76,8 @@ def run_headless(
     out: Callable[[str], None] = print,
 ) -> int:
     """Record; returns the process exit code (0 ok, 1 a command was refused in timed mode)."""
+    if rig.simulation.pacing == "fast":
+        return run_fast_simulation(rig, episodes, duration_s, out)
     recorder = build_recorder(rig)
     quit_event = threading.Event()
 
@@ -140,3 +144,16 @@ def run_headless(
         server.stop()
         recorder.close()
     return code
+
+
+def run_fast_simulation(rig: RigConfig, episodes: int | None, duration_s: float, out: Callable[[str], None]) -> int:
+    """`simulation.pacing: fast`: timed episodes rendered as fast as possible, no live devices."""
+    if not episodes:
+        raise ConfigError(f"simulation.pacing: fast records timed episodes only: give --episodes N")
+    if not all(d.simulated for d in rig.devices):
+        raise ConfigError("simulation.pacing: fast needs every device simulated")
+    t0 = time.monotonic()
+    for m in simulate_episodes(recorder_settings(rig), build_devices(rig), episodes, duration_s):
+        out(f"stopped {m.episode_id}: {m.duration_s:.2f} s, {m.drops} drops")
+    out(f"simulated {episodes} x {duration_s:g} s in {time.monotonic() - t0:.1f} s")
+    return 0

@@ -32,6 +32,11 @@ log = logging.getLogger(__name__)
 SOFTWARE = "dexwild 0.1.0"
 
 
+def session_name(rig_id: str) -> str:
+    """`<rig id>-<UTC now>`: with the rig id, unique across rigs and time."""
+    return f"{rig_id}-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
+
+
 class CommandRefused(RuntimeError):
     """A command cannot be carried out now; str() is the reason, for the collector to read."""
 
@@ -112,7 +117,7 @@ class Recorder:
         self._latest: dict[str, Stamped] = {}
         self._window: tuple[int, int | None] | None = None  # (start, stop) log-time window being recorded
         self._episode: _Active | None = None
-        self._session = f"{settings.rig_id}-{datetime.now(timezone.utc).strftime('%Y%m%dT%H%M%SZ')}"
+        self._session = session_name(settings.rig_id)
         self._seq = 0
         self._session_episodes: list[str] = []
         self._last: EpisodeSummary | None = None

@@ -1,0 +1,327 @@
+"""Simulated twins of every device kind, all looking at one shared :class:`SimWorld`.
+
+Each device's output is a pure function of scene time (`sample(t)`), so the offline simulator can
+call it directly in time order and get exactly what the paced devices deliver. `read()` paces it
+like hardware: capture k happens at scene time t_k = k / fps (host time epoch + t_k), the reading
+arrives `latency_ms` later, and a reader that falls more than a frame behind loses frames instead
+of receiving a burst. Ground-truth readings (/sim/...) carry their exact capture time; the others
+carry none, like a camera without timestamps, and the recorder subtracts the configured latency.
+"""
+from __future__ import annotations
+
+import logging
+import math
+import threading
+import time
+from abc import abstractmethod
+from typing import Sequence
+
+import cv2
+import numpy as np
+
+from devices import topics
+from devices.base import Device, DeviceError, Reading, TopicInfo
+from devices.config import (
+    AnyDeviceConfig,
+    DeviceConfig,
+    GloveConfig,
+    PalmCameraConfig,
+    RobotConfig,
+    TrackingCameraConfig,
+)
+from devices.hands import hand_joints
+from devices.samples import CameraIntrinsics, JointPositions, JpegImage, JsonRecord, Pose, Skeleton
+from devices.sim.geometry import quat_from_matrix
+from devices.sim.hand_model import hand_skeleton
+from devices.sim.palm import PalmRenderer
+from devices.sim.render import CubeView, TrackingRenderer, default_camera_matrix
+from devices.sim.world import SimWorld
+from devices.wrist_cube import wrist_cube
+
+log = logging.getLogger(__name__)
+
+_ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+_SIDE_SEED = {"left": 1, "right": 2}
+
+
+def mounted(image: np.ndarray, rotation: int) -> np.ndarray:
+    """The upright image as a camera mounted rotated by `rotation` degrees delivers it.
+
+    Convention: the delivered frame is the upright view turned clockwise by `rotation`, so turning
+    a delivered frame counter-clockwise by `rotation` gives the upright view back.
+    """
+    if rotation == 0:
+        return image
+    try:
+        return cv2.rotate(image, _ROTATE[rotation])
+    except KeyError:
+        raise ValueError(f"rotation must be 0, 90, 180 or 270, got {rotation!r}") from None
+
+
+def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
+    ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    if not ok:
+        raise DeviceError("JPEG encoding failed")
+    return buf.tobytes()
+
+
+def _pose(R: np.ndarray, p: np.ndarray, frame_id: str) -> Pose:
+    return Pose(position=np.array(p, dtype=float), orientation=quat_from_matrix(R), frame_id=frame_id)
+
+
+class SimDevice(Device):
+    """Pacing, latency and unplugging shared by all simulated devices.
+
+    `unplug()` / `replug()` may be called from any thread (tests use them to pull a cable): while
+    unplugged, `open()` and `read()` raise DeviceError, a blocked `read()` wakes at once, and a
+    session opened before the unplug stays dead until the device is opened again.
+    """
+
+    def __init__(self, config: DeviceConfig, world: SimWorld, epoch_mono_ns: int) -> None:
+        if config.fps <= 0:
+            raise ValueError(f"{config.name}: fps must be positive")
+        self.config = config
+        self.world = world
+        self.epoch_mono_ns = int(epoch_mono_ns)
+        self.name = config.name
+        self.fps = float(config.fps)
+        self.latency_ns = int(round(config.latency_ms * 1e6))
+        self._lock = threading.Lock()
+        self._unplug_event = threading.Event()
+        self._generation = 0  # bumped by unplug(); a session from an older generation is dead
+        self._session: int | None = None
+        self._next_k: int | None = None
+        self._send_latched = False
+
+    # ----- what subclasses provide ------------------------------------------------------------
+    @abstractmethod
+    def sample(self, t: float) -> list[Reading]:
+        """The readings captured at scene time t (seconds); a pure function of t."""
+
+    def latched(self) -> list[Reading]:
+        """Latched readings (e.g. intrinsics) that `read()` sends first after every open."""
+        return []
+
+    # ----- helpers ------------------------------------------------------------------------------
+    def capture_ns(self, t: float) -> int:
+        """Host monotonic time of scene time t."""
+        return self.epoch_mono_ns + int(round(t * 1e9))
+
+    @property
+    def unplugged(self) -> bool:
+        return self._unplug_event.is_set()
+
+    def unplug(self) -> None:
+        with self._lock:
+            self._generation += 1
+            self._unplug_event.set()
+
+    def replug(self) -> None:
+        with self._lock:
+            self._unplug_event.clear()
+
+    def _check(self) -> None:
+        with self._lock:
+            if self._unplug_event.is_set():
+                raise DeviceError(f"{self.name}: device unplugged")
+            if self._session != self._generation:
+                raise DeviceError(f"{self.name}: device not open (or unplugged since it was opened)")
+
+    # ----- Device -------------------------------------------------------------------------------
+    def open(self) -> None:
+        with self._lock:
+            if self._unplug_event.is_set():
+                raise DeviceError(f"{self.name}: device unplugged")
+            self._session = self._generation
+        self._next_k = None
+        self._send_latched = True
+
+    def close(self) -> None:
+        self._session = None
+
+    def read(self) -> list[Reading]:
+        self._check()
+        now = time.monotonic_ns()
+        since_epoch = now - self.epoch_mono_ns
+        if self._next_k is None:  # the first capture after opening
+            k = max(0, math.ceil(since_epoch * self.fps / 1e9))
+        else:
+            k = self._next_k
+            if now - (self.capture_ns(k / self.fps) + self.latency_ns) > 1e9 / self.fps:
+                # More than a frame late: deliver the newest frame that has arrived, drop the rest.
+                k = max(k, math.floor((since_epoch - self.latency_ns) * self.fps / 1e9))
+        t = k / self.fps
+        readings = self.sample(t)  # computed while "in transit", so heavy renders do not delay it
+        if self._send_latched:
+            readings = self.latched() + readings
+        deadline = self.capture_ns(t) + self.latency_ns
+        while (remaining := deadline - time.monotonic_ns()) > 0:
+            if self._unplug_event.wait(remaining / 1e9):
+                break
+        self._check()
+        self._next_k = k + 1
+        self._send_latched = False
+        return readings
+
+
+class SimTrackingCamera(SimDevice):
+    """The camera watching the wrist cubes of `sides`, with ground truth for each cube.
+
+    Frames are delivered as the mounted camera gives them: the rendered view turned by the
+    configured `rotation` (see :func:`mounted`). The intrinsics published on /tracking/calibration,
+    and the ground-truth poses in frame "tracking_camera", refer to the unrotated sensor image
+    (width x height = `resolution`); a consumer turns a frame back by `rotation` before using them.
+    """
+
+    def __init__(self, config: TrackingCameraConfig, world: SimWorld, epoch_mono_ns: int, sides: Sequence[str]) -> None:
+        super().__init__(config, world, epoch_mono_ns)
+        self.config: TrackingCameraConfig = config
+        self.sides = tuple(s for s in sides if s in world.sides)
+        width, height = config.resolution
+        if config.intrinsics is None:
+            K = default_camera_matrix(width, height)
+        else:
+            i = config.intrinsics
+            K = np.array([[i.fx, 0.0, i.cx], [0.0, i.fy, i.cy], [0.0, 0.0, 1.0]])
+            if any(abs(d) > 0 for d in i.distortion):
+                log.warning("%s: the simulated camera renders without distortion; ignoring %s", self.name, i.distortion)
+        K.setflags(write=False)
+        self.K = K
+        self.renderer = TrackingRenderer(width, height, K, seed=world.config.seed)
+        self._cubes = {s: wrist_cube(s) for s in self.sides}
+        self._calibration = CameraIntrinsics(
+            width=width, height=height, K=K, D=(0.0, 0.0, 0.0, 0.0, 0.0), frame_id=topics.TRACKING_FRAME
+        )
+
+    def topics(self) -> list[TopicInfo]:
+        out = [
+            TopicInfo(topics.TRACKING_IMAGE, JpegImage, self.fps),
+            TopicInfo(topics.TRACKING_CALIBRATION, CameraIntrinsics, 0.0),
+        ]
+        for s in self.sides:
+            out += [TopicInfo(topics.sim_wrist_pose(s), Pose, self.fps), TopicInfo(topics.sim_cube_visibility(s), JsonRecord, self.fps)]
+        return out
+
+    def latched(self) -> list[Reading]:
+        return [Reading(topics.TRACKING_CALIBRATION, self._calibration, latched=True)]
+
+    def render(self, t: float) -> tuple[np.ndarray, list[dict]]:
+        """The unrotated frame at scene time t and the per-side visibility records."""
+        views = [CubeView(self._cubes[s], *self.world.cube_in_camera(s, t), self.world.occluded(s, t)) for s in self.sides]
+        frame, seen = self.renderer.render(views)
+        records = [
+            {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}
+            for v, sn in zip(views, seen)
+        ]
+        return frame, records
+
+    def sample(self, t: float) -> list[Reading]:
+        frame, records = self.render(t)
+        data = encode_jpeg(mounted(frame, self.config.rotation), self.config.jpeg_quality)
+        truth_ns = self.capture_ns(t)
+        out = [Reading(topics.TRACKING_IMAGE, JpegImage(data, topics.TRACKING_FRAME))]
+        for s, rec in zip(self.sides, records):
+            R, p = self.world.wrist_in_camera(s, t)
+            out.append(Reading(topics.sim_wrist_pose(s), _pose(R, p, topics.TRACKING_FRAME), truth_ns))
+            out.append(Reading(topics.sim_cube_visibility(s), JsonRecord(rec), truth_ns))
+        return out
+
+
+class SimGlove(SimDevice):
+    """A glove streaming the 25-node skeleton (devices.skeleton) with ~1 mm measurement noise."""
+
+    NOISE_M = 0.001
+
+    def __init__(self, config: GloveConfig, world: SimWorld, epoch_mono_ns: int) -> None:
+        super().__init__(config, world, epoch_mono_ns)
+        self.config: GloveConfig = config
+        self.side = config.side
+        world.grasp(self.side, 0.0)  # fail now, not in the device thread, if the world lacks the side
+        self._frame = topics.wrist_frame(self.side)
+
+    def topics(self) -> list[TopicInfo]:
+        return [
+            TopicInfo(topics.glove_skeleton(self.side), Skeleton, self.fps),
+            TopicInfo(topics.sim_glove_keypoints(self.side), Skeleton, self.fps),
+        ]
+
+    def sample(self, t: float) -> list[Reading]:
+        pos, quat = hand_skeleton(self.world.grasp(self.side, t), self.side)
+        # Noise seeded by the capture instant, so sample(t) stays a pure function of t.
+        key = int(round(t * 1e6))
+        rng = np.random.default_rng([int(self.world.config.seed) & 0xFFFFFFFF, _SIDE_SEED[self.side], 7, key & 0xFFFFFFFFFFFF])
+        noisy = pos + rng.normal(0.0, self.NOISE_M, pos.shape)
+        noisy[0] = 0.0  # the hand root is the frame's origin by definition
+        return [
+            Reading(topics.glove_skeleton(self.side), Skeleton(noisy, quat.copy(), self._frame)),
+            Reading(topics.sim_glove_keypoints(self.side), Skeleton(pos.copy(), quat.copy(), self._frame), self.capture_ns(t)),
+        ]
+
+
+class SimPalmCamera(SimDevice):
+    """A palm camera: MJPG-like JPEG frames that move with the wrist and show the closing fingers.
+
+    Frames are rendered at `resolution` and delivered turned by `rotation` (see :func:`mounted`).
+    """
+
+    def __init__(self, config: PalmCameraConfig, world: SimWorld, epoch_mono_ns: int) -> None:
+        super().__init__(config, world, epoch_mono_ns)
+        self.config: PalmCameraConfig = config
+        self.side, self.role = config.side, config.role
+        world.grasp(self.side, 0.0)
+        width, height = config.resolution
+        seed = (int(world.config.seed) * 31 + _SIDE_SEED[self.side]) * 7 + (1 if self.role == "thumb" else 2)
+        # The thumb camera sees the fingers come in from the far side of the palm, the pinky one
+        # from the other, mirrored between the hands.
+        self.renderer = PalmRenderer(width, height, seed, from_right=(self.role == "thumb") == (self.side == "right"))
+        self._topic = topics.palm_image(self.side, self.role)
+        self._frame = topics.palm_frame(self.side, self.role)
+
+    def topics(self) -> list[TopicInfo]:
+        return [TopicInfo(self._topic, JpegImage, self.fps)]
+
+    def sample(self, t: float) -> list[Reading]:
+        R, p = self.world.wrist_in_camera(self.side, t)
+        frame = self.renderer.render(R, p, self.world.grasp(self.side, t))
+        data = encode_jpeg(mounted(frame, self.config.rotation), self.config.jpeg_quality)
+        return [Reading(self._topic, JpegImage(data, self._frame))]
+
+
+class SimRobot(SimDevice):
+    """A teleoperated arm and hand: end-effector pose in "robot_base" and hand joint positions."""
+
+    def __init__(self, config: RobotConfig, world: SimWorld, epoch_mono_ns: int) -> None:
+        super().__init__(config, world, epoch_mono_ns)
+        self.config: RobotConfig = config
+        self.side = config.side
+        world.grasp(self.side, 0.0)
+        self.joints = hand_joints(config.hand, self.side)
+        self.joint_names = tuple(j.name for j in self.joints)
+
+    def topics(self) -> list[TopicInfo]:
+        return [
+            TopicInfo(topics.robot_ee_pose(self.side), Pose, self.fps),
+            TopicInfo(topics.robot_hand_joints(self.side), JointPositions, self.fps),
+        ]
+
+    def sample(self, t: float) -> list[Reading]:
+        R, p = self.world.ee_in_base(self.side, t)
+        g = self.world.grasp(self.side, t)
+        q = np.array([j.grasp_angle(g) for j in self.joints])
+        return [
+            Reading(topics.robot_ee_pose(self.side), _pose(R, p, topics.ROBOT_BASE_FRAME)),
+            Reading(topics.robot_hand_joints(self.side), JointPositions(self.joint_names, q)),
+        ]
+
+
+def make_sim_device(config: AnyDeviceConfig, world: SimWorld, epoch_mono_ns: int, sides: Sequence[str]) -> SimDevice:
+    """The simulated twin for a device config (`sides`: the hands the tracking camera watches)."""
+    if isinstance(config, TrackingCameraConfig):
+        return SimTrackingCamera(config, world, epoch_mono_ns, sides)
+    if isinstance(config, GloveConfig):
+        return SimGlove(config, world, epoch_mono_ns)
+    if isinstance(config, PalmCameraConfig):
+        return SimPalmCamera(config, world, epoch_mono_ns)
+    if isinstance(config, RobotConfig):
+        return SimRobot(config, world, epoch_mono_ns)
+    raise ValueError(f"no simulated twin for {type(config).__name__}")
