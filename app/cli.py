@@ -8,6 +8,7 @@ import sys
 from pathlib import Path
 
 from app.config import RigConfig, load_rig_config
+from app.headless import UsageError
 from app.yamlconfig import ConfigError
 
 REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -30,9 +31,9 @@ def _store(args: argparse.Namespace):
     elif args.config:
         root = _rig(args).data_root
     else:
-        raise ConfigError("give --config <rig.yaml> or --data-root <folder>")
+        raise UsageError("give --config <rig.yaml> or --data-root <folder>")
     if not root.is_dir():
-        raise ConfigError(f"{root}: no such data folder")
+        raise UsageError(f"{root}: no such data folder")
     return EpisodeStore(root)
 
 
@@ -128,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
     try:
         return args.func(args)
-    except ConfigError as e:
+    except (ConfigError, UsageError) as e:
         return _fail(str(e))
     except KeyboardInterrupt:
         return 130

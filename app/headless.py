@@ -14,11 +14,14 @@ from typing import Callable, TextIO
 
 from app.config import RigConfig
 from app.wiring import build_devices, build_recorder, recorder_settings
-from app.yamlconfig import ConfigError
 from recorder.control import ControlServer, perform
 from recorder.recorder import CommandRefused, Recorder
 from recorder.simulate import simulate_episodes
 from recorder.triggers import TriggerMap
+
+class UsageError(Exception):
+    """The command line asks for something this configuration cannot do."""
+
 
 _CHAR_KEYS = {" ": "space", "\n": "enter", "\r": "enter", "\t": "tab", "\x1b": "esc"}
 
@@ -149,9 +152,9 @@ def run_headless(
 def run_fast_simulation(rig: RigConfig, episodes: int | None, duration_s: float, out: Callable[[str], None]) -> int:
     """`simulation.pacing: fast`: timed episodes rendered as fast as possible, no live devices."""
     if not episodes:
-        raise ConfigError(f"simulation.pacing: fast records timed episodes only: give --episodes N")
+        raise UsageError("simulation.pacing: fast records timed episodes only: give --episodes N")
     if not all(d.simulated for d in rig.devices):
-        raise ConfigError("simulation.pacing: fast needs every device simulated")
+        raise UsageError("simulation.pacing: fast needs every device simulated")
     t0 = time.monotonic()
     for m in simulate_episodes(recorder_settings(rig), build_devices(rig), episodes, duration_s):
         out(f"stopped {m.episode_id}: {m.duration_s:.2f} s, {m.drops} drops")

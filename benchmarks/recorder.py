@@ -9,11 +9,15 @@ stop -> ready latency per episode, and what chunk compression would buy on the r
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
 
 import psutil
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path[0] = str(REPO)  # this file is named like the `recorder` package: import the package, not it
 
 from app.config import load_rig_config
 from app.headless import wait_until_ready
@@ -21,8 +25,6 @@ from app.wiring import build_recorder
 from recorder.format.codec import Schema
 from recorder.format.writer import EpisodeFileWriter
 from recorder.format.reader import EpisodeReader
-
-REPO = Path(__file__).resolve().parent.parent
 
 
 def thread_cpu() -> dict[int, float]:

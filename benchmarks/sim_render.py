@@ -13,6 +13,7 @@ import cv2
 import numpy as np
 
 from devices.config import SimulationConfig
+from devices.sim.palm import PalmRenderer
 from devices.sim.render import CubeView, TrackingRenderer, default_camera_matrix
 from devices.sim.world import SimWorld
 from devices.wrist_cube import wrist_cube
@@ -43,11 +44,22 @@ def main() -> None:
         encode_s.append(t2 - t1)
         sizes.append(len(buf))
     r, e = np.array(render_s) * 1e3, np.array(encode_s) * 1e3
-    print(f"{args.width}x{args.height}, {len(args.sides)} cube(s), {args.frames} frames, cv2 threads {cv2.getNumThreads()}")
+    print(f"{args.width}x{args.height}, {len(args.sides)} cube(s), {args.frames} frames, "
+          f"cv2 threads {cv2.getNumThreads()}")
     print(f"render  mean {r.mean():.2f} ms  p95 {np.percentile(r, 95):.2f} ms")
     print(f"encode  mean {e.mean():.2f} ms  p95 {np.percentile(e, 95):.2f} ms  (JPEG q{args.quality}, "
           f"{np.mean(sizes) / 1e3:.0f} kB)")
     print(f"total   mean {(r + e).mean():.2f} ms per frame = {(r + e).mean() * 60 / 10:.0f}% of one core at 60 fps")
+
+    # A palm camera (320x240, JPEG q85), for comparison: four of them run beside the tracking camera.
+    palm = PalmRenderer(320, 240, seed=1, from_right=True)
+    side = args.sides[0]
+    t0 = time.perf_counter()
+    for k in range(args.frames):
+        t = k / 60.0
+        img = palm.render(*world.wrist_in_camera(side, t), world.grasp(side, t))
+        cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, 85])
+    print(f"palm    mean {(time.perf_counter() - t0) / args.frames * 1e3:.2f} ms per 320x240 frame incl. encode")
 
 
 if __name__ == "__main__":

@@ -48,9 +48,15 @@ def _v1(side: str) -> tuple[HandJoint, ...]:
             HandJoint(f"{finger}_dip", -0.366, 2.042, (str(base + 3),), 1),
         ]
     if side == "right":
-        joints += [HandJoint("thumb_cmc", -0.349, 2.094, ("12",), 1), HandJoint("thumb_axial", -0.47, 2.443, ("13",), 1)]
+        joints += [
+            HandJoint("thumb_cmc", -0.349, 2.094, ("12",), 1),
+            HandJoint("thumb_axial", -0.47, 2.443, ("13",), 1),
+        ]
     else:
-        joints += [HandJoint("thumb_cmc", -2.094, 0.349, ("12",), -1), HandJoint("thumb_axial", -2.443, 0.47, ("13",), -1)]
+        joints += [
+            HandJoint("thumb_cmc", -2.094, 0.349, ("12",), -1),
+            HandJoint("thumb_axial", -2.443, 0.47, ("13",), -1),
+        ]
     joints += [HandJoint("thumb_mcp", -1.20, 1.90, ("14",), 1), HandJoint("thumb_ip", -1.34, 1.88, ("15",), 1)]
     return tuple(joints)
 

@@ -28,7 +28,15 @@ class KeyboardTrigger:
         self._listener.wait()
 
     def stop(self) -> None:
-        if self._listener is not None:
-            self._listener.stop()
+        if self._listener is None:
+            return
+        self._listener.stop()
+        self._listener.join(0.3)
+        if self._listener.is_alive():
+            # On Xorg the listener only notices stop() at the next input event (pynput issue #583):
+            # a shift tap, which no application acts on, wakes it.
+            from pynput.keyboard import Controller, Key
+
+            Controller().tap(Key.shift)
             self._listener.join(2.0)
-            self._listener = None
+        self._listener = None

@@ -36,8 +36,12 @@ _AXES = {
 # (face, marker id or None, marker right direction) per side, faces in the order of FACES.
 # The +Z face has no marker; its "right" only orders the corners of its outline.
 _LAYOUT: dict[str, tuple[tuple[str, int | None, str], ...]] = {
-    "right": (("+Z", None, "+Y"), ("-Z", 3, "-Y"), ("+Y", 0, "+Z"), ("-Y", 4, "+Z"), ("+X", 5, "-Y"), ("-X", 2, "+Z")),
-    "left": (("+Z", None, "+Y"), ("-Z", 46, "-X"), ("+Y", 44, "-X"), ("-Y", 45, "+Z"), ("+X", 47, "+Z"), ("-X", 43, "+Z")),
+    "right": (
+        ("+Z", None, "+Y"), ("-Z", 3, "-Y"), ("+Y", 0, "+Z"), ("-Y", 4, "+Z"), ("+X", 5, "-Y"), ("-X", 2, "+Z"),
+    ),
+    "left": (
+        ("+Z", None, "+Y"), ("-Z", 46, "-X"), ("+Y", 44, "-X"), ("-Y", 45, "+Z"), ("+X", 47, "+Z"), ("-X", 43, "+Z"),
+    ),
 }
 
 # Glove wrist frame axes (devices.skeleton: +x to the fingers, +z out of the back of the hand)
@@ -98,7 +102,8 @@ def _square(normal: tuple[float, ...], right: tuple[float, ...], centre_dist: fl
     n, r = np.array(normal), np.array(right)
     d = np.cross(r, n)
     c = centre_dist * n
-    return np.array([c - half * r - half * d, c + half * r - half * d, c + half * r + half * d, c - half * r + half * d])
+    r, d = half * r, half * d
+    return np.array([c - r - d, c + r - d, c + r + d, c - r + d])
 
 
 @lru_cache(maxsize=None)

@@ -268,6 +268,10 @@ class Recorder:
             except OSError as e:  # disk full or gone: keep what is on disk for recovery
                 self._abandon(ep, f"writing failed ({e.strerror or e}); the episode will be recovered at the next start")
                 continue
+            except Exception as e:  # a bug must not take the writer thread (and every later episode) down
+                log.exception("writer failed")
+                self._abandon(ep, f"recording failed ({type(e).__name__}: {e}); the episode will be recovered at the next start")
+                continue
             now = time.monotonic()
             if now >= next_disk_check:
                 next_disk_check = now + 1.0
@@ -296,7 +300,11 @@ class Recorder:
         stop = ep.stop_ns
         for item in batch:
             if item.log_time_ns >= ep.start_ns and (stop is None or item.log_time_ns <= stop):
-                ep.writer.write(item.topic, item.payload, item.log_time_ns, item.publish_time_ns)
+                try:
+                    ep.writer.write(item.topic, item.payload, item.log_time_ns, item.publish_time_ns)
+                except (TypeError, ValueError) as e:  # a malformed sample: count it, keep recording
+                    ep.writer.count_drops(item.topic, 1)
+                    self._message = f"{item.topic}: a sample could not be encoded ({e})"
         for topic, n in self._cache.take_drops().items():
             ep.writer.count_drops(topic, n)
 

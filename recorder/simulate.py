@@ -31,9 +31,10 @@ class _Due:
 
 
 def _schedule(devices: list[SimDevice], t0: float, t1: float) -> Iterator[_Due]:
-    """Every capture of every device in [t0, t1), merged in order of arrival at the host."""
+    """Every capture of every device arriving in [t0, t1), merged in order of arrival at the host."""
     def one(i: int, d: SimDevice) -> Iterator[_Due]:
-        for k in range(math.ceil(t0 * d.fps), math.ceil(t1 * d.fps)):
+        lat = d.latency_ns / 1e9
+        for k in range(math.ceil((t0 - lat) * d.fps), math.ceil((t1 - lat) * d.fps)):
             yield _Due(d.capture_ns(k / d.fps) + d.latency_ns, i, k)
 
     return heapq.merge(*(one(i, d) for i, d in enumerate(devices)))
@@ -48,7 +49,7 @@ def simulate_episodes(
     session = session_name(settings.rig_id)
     epoch = min(d.epoch_mono_ns for d in devices)
     out = []
-    t = 0.0
+    t = 1.0  # scene time of the first episode's start; earlier captures may arrive inside it
     for seq in range(1, episodes + 1):
         episode_id = f"{session}-{seq:03d}"
         start_ns = clock.to_unix_ns(epoch + int(t * 1e9))

@@ -103,3 +103,22 @@ def test_truncated_file_is_a_clear_read_error(tmp_path, rng):
     (tmp_path / "junk.mcap").write_bytes(b"not an mcap file at all")
     with pytest.raises(EpisodeReadError, match="junk.mcap"):
         EpisodeReader(tmp_path / "junk.mcap")
+
+
+def test_skeleton_wire_encoding_equals_protobuf_field_by_field(rng):
+    from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame
+
+    pos = rng.normal(size=(25, 3))
+    pos[3] = 0.0  # zeros are written explicitly by us, omitted by protobuf: both must decode alike
+    quat = rng.normal(size=(25, 4))
+    data = codec.encode(Skeleton(pos, quat, "left_wrist"), 1_700_000_000_123_456_789)
+    msg = PosesInFrame.FromString(data)
+    assert msg.frame_id == "left_wrist" and len(msg.poses) == 25
+    assert (msg.timestamp.seconds, msg.timestamp.nanos) == (1_700_000_000, 123_456_789)
+    ref = PosesInFrame(frame_id="left_wrist")
+    for p, q in zip(pos, quat):
+        pose = ref.poses.add()
+        pose.position.x, pose.position.y, pose.position.z = p
+        pose.orientation.x, pose.orientation.y, pose.orientation.z, pose.orientation.w = q
+    ref.timestamp.seconds, ref.timestamp.nanos = 1_700_000_000, 123_456_789
+    assert msg == ref

@@ -158,3 +158,58 @@ def test_other_rigs_record_all_their_topics(tmp_path, config):
         assert metadata["episode"]["sides"] == ('["left", "right"]' if "bimanual" in config else '["right"]')
         if "robot" in config:
             assert metadata["episode"]["embodiment"] == "robot" and "/right/robot/hand_joints" in topics
+
+
+def test_unplugged_device_is_reported_and_others_keep_recording(single):
+    glove = next(d for d in single._devices if d.name == "right_glove")
+    single.start()
+    time.sleep(0.5)
+    glove.unplug()
+    deadline = time.monotonic() + 3
+    while time.monotonic() < deadline:
+        health = {d.name: d for d in single.status().devices}
+        if health["right_glove"].state == "disconnected":
+            break
+        time.sleep(0.05)
+    assert health["right_glove"].state == "disconnected" and health["right_glove"].errors >= 1
+    assert "unplugged" in health["right_glove"].last_error
+    time.sleep(1.0)
+    health = {d.name: d for d in single.status().devices}
+    assert health["tracking"].state == "ok" and health["tracking"].rate_hz == pytest.approx(60, rel=0.1)
+    glove.replug()
+    deadline = time.monotonic() + 5
+    while {d.name: d for d in single.status().devices}["right_glove"].state != "ok" and time.monotonic() < deadline:
+        time.sleep(0.05)
+    health = {d.name: d for d in single.status().devices}["right_glove"]
+    assert health.state == "ok" and health.connected
+    summary = single.stop()
+    topics, _, _ = official_summary(single.store.root / single.session / summary.file)
+    # The glove's gap shows in its count; the cameras did not wait for it.
+    assert topics["/right/glove/skeleton"] < 120 * summary.duration_s * 0.8
+    assert topics["/tracking/image"] == pytest.approx(60 * summary.duration_s, rel=0.02)
+
+
+def test_full_queue_drops_are_counted_per_topic_and_reach_the_health_record(tmp_path):
+    from devices.samples import JsonRecord
+    from recorder.cache import MessageCache, Stamped
+    from recorder.format.metadata import EpisodeMeta
+    from recorder.format.writer import EpisodeFileWriter
+
+    cache = MessageCache()
+    cache.add_source("glove", 3)
+    kept = [cache.put("glove", Stamped("/right/glove/skeleton", JsonRecord({"i": i}), i, i)) for i in range(5)]
+    assert kept == [True, True, True, False, False]
+    assert cache.drops_by_source() == {"glove": 2}
+    items = cache.take_all(timeout=0)
+    assert [it.payload.data["i"] for it in items] == [0, 1, 2]
+    meta = EpisodeMeta(episode_id="e", embodiment="human", sides=("right",), task="t")
+    w = EpisodeFileWriter(tmp_path / "e.mcap", meta)
+    for it in items:
+        w.write(it.topic, it.payload, it.log_time_ns, it.publish_time_ns)
+    for topic, n in cache.take_drops().items():
+        w.count_drops(topic, n)
+    w.finish(1.0)
+    _, metadata, _ = official_summary(tmp_path / "e.mcap")
+    import json
+
+    assert json.loads(metadata["health"]["/right/glove/skeleton"]) == {"count": 3, "mean_rate_hz": 3.0, "max_gap_ms": 0.0, "drops": 2}

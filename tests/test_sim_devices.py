@@ -78,7 +78,8 @@ def test_cube_corners_match_reference_exactly():
         assert set(markers) == set(cube.markers)
         for marker_id, m in markers.items():
             assert cube.markers[marker_id].face == m["face"]
-            assert np.array_equal(cube.markers[marker_id].corners, np.array(m["corners"], dtype=float)), (side, marker_id)
+            expected = np.array(m["corners"], dtype=float)
+            assert np.array_equal(cube.markers[marker_id].corners, expected), (side, marker_id)
         assert cube.marker_on("+Z") is None
 
 
@@ -89,11 +90,14 @@ def test_skeleton_contract():
         assert skeleton.MID_AND_TIP[finger] == nodes[-2:]
         assert skeleton.PARENTS[nodes[0]] == 0
         assert all(skeleton.PARENTS[b] == a for a, b in zip(nodes, nodes[1:]))
-    assert skeleton.MID_AND_TIP == {"thumb": (23, 24), "index": (4, 5), "middle": (9, 10), "ring": (19, 20), "pinky": (14, 15)}
+    assert skeleton.MID_AND_TIP == {
+        "thumb": (23, 24), "index": (4, 5), "middle": (9, 10), "ring": (19, 20), "pinky": (14, 15)
+    }
 
 
 @needs_reference
-@pytest.mark.parametrize("hand,urdf_side", [("leap_v1", "right"), ("leap_v1", "left"), ("leap_v2", "right"), ("leap_v2", "left")])
+@pytest.mark.parametrize("hand", ["leap_v1", "leap_v2"])
+@pytest.mark.parametrize("urdf_side", ["left", "right"])
 def test_hand_joint_limits_are_the_urdf_limits(hand, urdf_side):
     root = ET.parse(REFERENCE / "hands" / f"{hand}_{urdf_side}.urdf").getroot()
     limits = {
@@ -245,7 +249,8 @@ def test_palm_frames(world_lr, rotation):
     frames = []
     for t in (1.0, 1.0 + 1 / 60, 20.0):
         (r,) = cam.sample(t)
-        assert r.topic == topics.palm_image("left", "pinky") and r.payload.frame_id == topics.palm_frame("left", "pinky")
+        assert r.topic == topics.palm_image("left", "pinky")
+        assert r.payload.frame_id == topics.palm_frame("left", "pinky")
         frames.append(_decode(r.payload).astype(float))
         assert frames[-1].shape == (240, 320, 3)
     assert np.mean(np.abs(frames[2] - frames[0])) > 10.0  # distant times look different
@@ -308,12 +313,13 @@ def test_late_reader_drops_frames_instead_of_bursting(world_lr):
     glove.open()
     first = glove.read()[1].capture_mono_ns
     time.sleep(0.2)  # 20 frame periods
-    t0 = time.monotonic_ns()
+    resumed = time.monotonic_ns()
     after = glove.read()[1].capture_mono_ns
     again = glove.read()[1].capture_mono_ns
-    assert after - first > 0.15e9  # skipped ahead to the newest frame
-    assert again - after == pytest.approx(1e7, abs=2)  # then continues on the grid
-    assert time.monotonic_ns() - t0 > 0.5e7  # and waited for it: no burst
+    received = time.monotonic_ns()
+    assert after - first > 0.15e9 and after > resumed - 1.1e7  # skipped ahead to the newest frame
+    assert again - after == pytest.approx(1e7, abs=2)  # then continues on the frame grid
+    assert received >= again  # and waited for that frame instead of bursting
 
 
 def test_unplug_and_replug(world_lr):

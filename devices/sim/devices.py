@@ -199,7 +199,8 @@ class SimTrackingCamera(SimDevice):
             TopicInfo(topics.TRACKING_CALIBRATION, CameraIntrinsics, 0.0),
         ]
         for s in self.sides:
-            out += [TopicInfo(topics.sim_wrist_pose(s), Pose, self.fps), TopicInfo(topics.sim_cube_visibility(s), JsonRecord, self.fps)]
+            out.append(TopicInfo(topics.sim_wrist_pose(s), Pose, self.fps))
+            out.append(TopicInfo(topics.sim_cube_visibility(s), JsonRecord, self.fps))
         return out
 
     def latched(self) -> list[Reading]:
@@ -207,7 +208,8 @@ class SimTrackingCamera(SimDevice):
 
     def render(self, t: float) -> tuple[np.ndarray, list[dict]]:
         """The unrotated frame at scene time t and the per-side visibility records."""
-        views = [CubeView(self._cubes[s], *self.world.cube_in_camera(s, t), self.world.occluded(s, t)) for s in self.sides]
+        w = self.world
+        views = [CubeView(self._cubes[s], *w.cube_in_camera(s, t), w.occluded(s, t)) for s in self.sides]
         frame, seen = self.renderer.render(views)
         records = [
             {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}
@@ -249,12 +251,14 @@ class SimGlove(SimDevice):
         pos, quat = hand_skeleton(self.world.grasp(self.side, t), self.side)
         # Noise seeded by the capture instant, so sample(t) stays a pure function of t.
         key = int(round(t * 1e6))
-        rng = np.random.default_rng([int(self.world.config.seed) & 0xFFFFFFFF, _SIDE_SEED[self.side], 7, key & 0xFFFFFFFFFFFF])
+        seed = int(self.world.config.seed) & 0xFFFFFFFF
+        rng = np.random.default_rng([seed, _SIDE_SEED[self.side], 7, key & 0xFFFFFFFFFFFF])
         noisy = pos + rng.normal(0.0, self.NOISE_M, pos.shape)
         noisy[0] = 0.0  # the hand root is the frame's origin by definition
+        truth = Skeleton(pos.copy(), quat.copy(), self._frame)
         return [
             Reading(topics.glove_skeleton(self.side), Skeleton(noisy, quat.copy(), self._frame)),
-            Reading(topics.sim_glove_keypoints(self.side), Skeleton(pos.copy(), quat.copy(), self._frame), self.capture_ns(t)),
+            Reading(topics.sim_glove_keypoints(self.side), truth, self.capture_ns(t)),
         ]
 
 

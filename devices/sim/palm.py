@@ -58,7 +58,10 @@ class PalmRenderer:
         zoom = float(np.clip(0.9 / max(p[2], 0.2), _MIN_ZOOM, 2.5))  # nearer the scene, the larger it looks
         th, tw = self.texture.shape[:2]
         # Pan with the wrist's position, folded back and forth within the texture (a triangle wave).
-        centre = (tw / 2.0 + _fold(900.0 * p[0], self._pan_limit[0]), th / 2.0 + _fold(900.0 * p[1], self._pan_limit[1]))
+        centre = (
+            tw / 2.0 + _fold(900.0 * p[0], self._pan_limit[0]),
+            th / 2.0 + _fold(900.0 * p[1], self._pan_limit[1]),
+        )
         M = cv2.getRotationMatrix2D(centre, roll, zoom)
         M[:, 2] += (w / 2.0 - centre[0], h / 2.0 - centre[1])  # bring the pan centre to the frame centre
         frame = cv2.warpAffine(self.texture, M, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)

@@ -17,7 +17,7 @@ behind an occluder for about `occlusion_share` of the time, in windows of 0.2-1.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields, replace
 from typing import Sequence
 
 import numpy as np
@@ -72,9 +72,17 @@ class _Track:
     occ_start: np.ndarray
     occ_end: np.ndarray
     sway_amp: np.ndarray  # (3, K) metres: small continuous hand sway so no pose is ever frozen
-    sway_freq: np.ndarray  # (3, K) Hz, whole cycles per CYCLE so the scene wraps smoothly
+    sway_freq: np.ndarray  # (3, K) Hz, whole cycles per period so the scene wraps smoothly
     sway_phase: np.ndarray  # (3, K)
     period: float
+
+
+def _freeze(track: _Track) -> _Track:
+    for f in fields(track):
+        value = getattr(track, f.name)
+        if isinstance(value, np.ndarray):
+            value.setflags(write=False)
+    return track
 
 
 class SimWorld:
@@ -95,7 +103,15 @@ class SimWorld:
         self.sides = sides
         self.view_tan = view_tan
         lanes = _LANES_BIMANUAL if len(set(sides)) > 1 else _LANES_SINGLE
-        self._tracks = {s: self._build(s, lanes[s]) for s in sides}
+        tracks = {s: self._build(s, lanes[s]) for s in sides}
+        # One period for the whole scene: the shorter cycles dwell a little longer at their end.
+        period = max((tr.period for tr in tracks.values()), default=CYCLE_S)
+        for s, tr in tracks.items():
+            t_end = tr.t_end.copy()
+            t_end[-1] = period
+            tracks[s] = _freeze(replace(tr, t_end=t_end, period=period,
+                                        sway_freq=np.round(tr.sway_freq * period) / period))
+        self._tracks = tracks
         # Robot base: x forward, y left, z up; the tracking camera sits 0.3 m behind and 0.6 m above
         # it, looking forward and 35 degrees down, so the reaches land 0.3-0.9 m in front of the base.
         pitch = np.deg2rad(35.0)
@@ -156,9 +172,9 @@ class SimWorld:
         dwell_in, dwell_out = rng.uniform(0.4, 1.8, n), rng.uniform(0.4, 1.4, n)
         grips = rng.uniform(0.6, 1.0, n)
         excursion = rng.uniform(1.5, 3.5, n)
-        # Segment i moves from target i to target i + 1; target 0 also closes the cycle.
+        # Segment j moves from target j to target j + 1; the last one returns to target 0.
         rows: list[tuple] = []
-        t, out_time, prev = 0.0, 0.0, 0
+        t, out_time = 0.0, 0.0
         pts, qs = [p_in[0]], [q_in[0]]
         i = 1
         while True:
@@ -184,8 +200,8 @@ class SimWorld:
         pts_a, qs_a = np.array(pts), np.array(qs)
         occ_start, occ_end = self._occlusions(side, t)
         srng = self._rng(side, 2)
-        k = 3
-        track = _Track(
+        k = 3  # sway: three sines per axis
+        return _Track(
             t_start=cols[0],
             t_arrive=cols[1],
             t_end=cols[2],
@@ -198,15 +214,10 @@ class SimWorld:
             occ_start=occ_start,
             occ_end=occ_end,
             sway_amp=srng.uniform(0.001, 0.003, (3, k)),
-            sway_freq=np.round(srng.uniform(0.2, 0.9, (3, k)) * t) / t,
+            sway_freq=srng.uniform(0.2, 0.9, (3, k)),  # made whole cycles per period in __init__
             sway_phase=srng.uniform(0.0, 2 * np.pi, (3, k)),
             period=t,
         )
-        for name in track.__dataclass_fields__:
-            value = getattr(track, name)
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
-        return track
 
     def _occlusions(self, side: str, period: float) -> tuple[np.ndarray, np.ndarray]:
         share = float(self.config.occlusion_share)
@@ -230,8 +241,8 @@ class SimWorld:
     # ----- queries ------------------------------------------------------------------------------
     @property
     def period_s(self) -> float:
-        """After this many seconds the scene repeats (per side; the longest)."""
-        return max(tr.period for tr in self._tracks.values())
+        """After this many seconds (about CYCLE_S) the whole scene repeats."""
+        return next(iter(self._tracks.values())).period if self._tracks else CYCLE_S
 
     def _track(self, side: str) -> _Track:
         try:

@@ -65,6 +65,70 @@ def schema_for(payload_type: type) -> Schema:
     return _SCHEMAS[payload_type]
 
 
+def _json_default(obj: Any) -> Any:
+    """numpy scalars and arrays inside records (devices compute with numpy)."""
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"{type(obj).__name__} is not JSON serializable")
+
+
+def _wire_layout() -> tuple[np.dtype, dict[str, int]]:
+    """Wire layout of one `repeated foxglove.Pose poses` entry with every field present.
+
+    Built from the schema's own field numbers; proto3 allows zero-valued fields on the wire, so a
+    fixed 69-byte record per pose is valid and lets numpy encode a 25-node skeleton in one copy
+    (field-by-field protobuf assignment cost ~90 µs per skeleton, most of the writer's time).
+    """
+    pose = PosesInFrame.DESCRIPTOR.fields_by_name["poses"]
+    pos, ori = pose.message_type.fields_by_name["position"], pose.message_type.fields_by_name["orientation"]
+    vec_fields = [pos.message_type.fields_by_name[k].number for k in "xyz"]
+    quat_fields = [ori.message_type.fields_by_name[k].number for k in "xyzw"]
+    fixed64, length_delimited = 1, 2
+    fields: list[tuple[str, str]] = []
+    consts: dict[str, int] = {}
+
+    def const(name: str, value: int) -> None:
+        fields.append((name, "u1"))
+        consts[name] = value
+
+    def doubles(prefix: str, numbers: list[int]) -> None:
+        for axis, n in zip("xyzw", numbers):
+            const(f"{prefix}{axis}_tag", n << 3 | fixed64)
+            fields.append((f"{prefix}{axis}", "<f8"))
+
+    vec_len, quat_len = 9 * len(vec_fields), 9 * len(quat_fields)
+    const("pose_tag", pose.number << 3 | length_delimited)
+    const("pose_len", 2 + vec_len + 2 + quat_len)
+    const("pos_tag", pos.number << 3 | length_delimited)
+    const("pos_len", vec_len)
+    doubles("p", vec_fields)
+    const("ori_tag", ori.number << 3 | length_delimited)
+    const("ori_len", quat_len)
+    doubles("q", quat_fields)
+    assert consts["pose_len"] < 128  # one-byte varint lengths
+    return np.dtype(fields), consts
+
+
+_POSE_DTYPE, _POSE_CONSTS = _wire_layout()
+_POSE_TEMPLATE = np.zeros(64, dtype=_POSE_DTYPE)
+for _name, _value in _POSE_CONSTS.items():
+    _POSE_TEMPLATE[_name] = _value
+
+
+def _poses_wire(positions: np.ndarray, orientations: np.ndarray) -> bytes:
+    p = np.asarray(positions, dtype=float).reshape(-1, 3)
+    q = np.asarray(orientations, dtype=float).reshape(-1, 4)
+    n = len(p)
+    rec = _POSE_TEMPLATE[:n].copy() if n <= len(_POSE_TEMPLATE) else np.resize(_POSE_TEMPLATE, n)
+    for i, axis in enumerate("xyz"):
+        rec["p" + axis] = p[:, i]
+    for i, axis in enumerate("xyzw"):
+        rec["q" + axis] = q[:, i]
+    return rec.tobytes()
+
+
 def _set_time(msg: Any, unix_ns: int) -> None:
     msg.timestamp.seconds, msg.timestamp.nanos = divmod(unix_ns, 1_000_000_000)
 
@@ -78,16 +142,17 @@ def _set_pose(dst: Any, position: np.ndarray, orientation: np.ndarray) -> None:
 def encode(payload: Payload, timestamp_unix_ns: int) -> bytes:
     """Serialize a payload; timestamp (capture estimate) goes into the message's own header."""
     if isinstance(payload, JsonRecord):
-        return json.dumps(payload.data, separators=(",", ":")).encode()
+        return json.dumps(payload.data, separators=(",", ":"), default=_json_default).encode()
     if isinstance(payload, JpegImage):
         msg = CompressedImage(frame_id=payload.frame_id, data=payload.data, format="jpeg")
     elif isinstance(payload, Pose):
         msg = PoseInFrame(frame_id=payload.frame_id)
         _set_pose(msg.pose, payload.position, payload.orientation)
     elif isinstance(payload, Skeleton):
-        msg = PosesInFrame(frame_id=payload.frame_id)
-        for p, q in zip(payload.positions, payload.orientations):
-            _set_pose(msg.poses.add(), p, q)
+        head = PosesInFrame(frame_id=payload.frame_id)
+        _set_time(head, timestamp_unix_ns)
+        # Concatenated protobuf messages merge, so the repeated poses can be appended as bytes.
+        return head.SerializeToString() + _poses_wire(payload.positions, payload.orientations)
     elif isinstance(payload, JointPositions):
         msg = JointStates()
         for name, pos in zip(payload.names, payload.positions):
