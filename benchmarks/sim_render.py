@@ -36,7 +36,7 @@ def main() -> None:
         t = k / 60.0
         views = [CubeView(cubes[s], *world.cube_in_camera(s, t), world.occluded(s, t)) for s in args.sides]
         t0 = time.perf_counter()
-        frame, _ = renderer.render(views)
+        frame, _ = renderer.render(views, noise_key=k)  # with sensor noise, as the device renders
         t1 = time.perf_counter()
         ok, buf = cv2.imencode(".jpg", frame, [cv2.IMWRITE_JPEG_QUALITY, args.quality])
         t2 = time.perf_counter()

@@ -308,18 +308,20 @@ def test_paced_read_rate_and_timestamps(world_lr):
         assert abs((nxt - cap) - period) < 1 or nxt - cap > period  # on the frame grid; gaps only if dropped
 
 
-def test_late_reader_drops_frames_instead_of_bursting(world_lr):
+def test_late_reader_loses_the_oldest_frames_not_the_newest(world_lr):
     glove = SimGlove(GloveConfig(name="g", side="left", fps=100.0, latency_ms=0.0), world_lr, time.monotonic_ns())
+    assert glove.queue_frames == 5  # 50 ms of frames wait for a late reader
     glove.open()
     first = glove.read()[1].capture_mono_ns
-    time.sleep(0.2)  # 20 frame periods
+    time.sleep(0.2)  # 20 frame periods: the queue overflowed
     resumed = time.monotonic_ns()
-    after = glove.read()[1].capture_mono_ns
-    again = glove.read()[1].capture_mono_ns
-    received = time.monotonic_ns()
-    assert after - first > 0.15e9 and after > resumed - 1.1e7  # skipped ahead to the newest frame
-    assert again - after == pytest.approx(1e7, abs=2)  # then continues on the frame grid
-    assert received >= again  # and waited for that frame instead of bursting
+    got = []
+    for _ in range(glove.queue_frames + 1):
+        got.append(glove.read()[1].capture_mono_ns)
+        assert time.monotonic_ns() >= got[-1]  # never delivered before its capture
+    assert got[0] - first > 0.14e9 and got[0] > resumed - 6e7  # the backlog was dropped ...
+    assert np.all(np.abs(np.diff(got) - 1e7) <= 2)  # ... the queued frames follow on the frame grid
+    assert got[-1] > resumed  # and the reader then waits for new captures: no endless burst
 
 
 def test_unplug_and_replug(world_lr):

@@ -2,10 +2,12 @@
 
 Each device's output is a pure function of scene time (`sample(t)`), so the offline simulator can
 call it directly in time order and get exactly what the paced devices deliver. `read()` paces it
-like hardware: capture k happens at scene time t_k = k / fps (host time epoch + t_k), the reading
-arrives `latency_ms` later, and a reader that falls more than a frame behind loses frames instead
-of receiving a burst. Ground-truth readings (/sim/...) carry their exact capture time; the others
-carry none, like a camera without timestamps, and the recorder subtracts the configured latency.
+like hardware: capture k happens at scene time t_k = k / fps (host time epoch + t_k) and the reading
+arrives `latency_ms` later. Like a driver's buffer queue, about 50 ms of frames wait for a reader
+that falls behind (a short stall costs nothing); a reader later than that loses the oldest frames
+instead of receiving the whole backlog. Ground-truth readings (/sim/...) carry their exact capture
+time; the others carry none, like a camera without timestamps, and the recorder subtracts the
+configured latency.
 """
 from __future__ import annotations
 
@@ -77,6 +79,8 @@ class SimDevice(Device):
     session opened before the unplug stays dead until the device is opened again.
     """
 
+    QUEUE_S = 0.05  # how much a late reader finds queued (V4L2 keeps ~4 buffers, a serial port more)
+
     def __init__(self, config: DeviceConfig, world: SimWorld, epoch_mono_ns: int) -> None:
         if config.fps <= 0:
             raise ValueError(f"{config.name}: fps must be positive")
@@ -86,6 +90,7 @@ class SimDevice(Device):
         self.name = config.name
         self.fps = float(config.fps)
         self.latency_ns = int(round(config.latency_ms * 1e6))
+        self.queue_frames = max(1, round(self.QUEUE_S * self.fps))
         self._lock = threading.Lock()
         self._unplug_event = threading.Event()
         self._generation = 0  # bumped by unplug(); a session from an older generation is dead
@@ -147,9 +152,10 @@ class SimDevice(Device):
             k = max(0, math.ceil(since_epoch * self.fps / 1e9))
         else:
             k = self._next_k
-            if now - (self.capture_ns(k / self.fps) + self.latency_ns) > 1e9 / self.fps:
-                # More than a frame late: deliver the newest frame that has arrived, drop the rest.
-                k = max(k, math.floor((since_epoch - self.latency_ns) * self.fps / 1e9))
+            if now - (self.capture_ns(k / self.fps) + self.latency_ns) > self.queue_frames * 1e9 / self.fps:
+                # The queue overflowed: only the newest `queue_frames` arrived frames are still there.
+                newest = math.floor((since_epoch - self.latency_ns) * self.fps / 1e9)
+                k = max(k, newest - self.queue_frames + 1)
         t = k / self.fps
         readings = self.sample(t)  # computed while "in transit", so heavy renders do not delay it
         if self._send_latched:
@@ -176,7 +182,10 @@ class SimTrackingCamera(SimDevice):
     def __init__(self, config: TrackingCameraConfig, world: SimWorld, epoch_mono_ns: int, sides: Sequence[str]) -> None:
         super().__init__(config, world, epoch_mono_ns)
         self.config: TrackingCameraConfig = config
-        self.sides = tuple(s for s in sides if s in world.sides)
+        missing = [s for s in sides if s not in world.sides]
+        if missing:
+            raise ValueError(f"{self.name}: the world has no {missing} hand (sides: {world.sides})")
+        self.sides = tuple(sides)
         width, height = config.resolution
         if config.intrinsics is None:
             K = default_camera_matrix(width, height)
@@ -210,7 +219,7 @@ class SimTrackingCamera(SimDevice):
         """The unrotated frame at scene time t and the per-side visibility records."""
         w = self.world
         views = [CubeView(self._cubes[s], *w.cube_in_camera(s, t), w.occluded(s, t)) for s in self.sides]
-        frame, seen = self.renderer.render(views)
+        frame, seen = self.renderer.render(views, noise_key=int(round(t * self.fps)))
         records = [
             {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}
             for v, sn in zip(views, seen)

@@ -93,6 +93,10 @@ def make_background(width: int, height: int, seed: int) -> np.ndarray:
     return np.clip(img.astype(np.float32) + grain, 20, 230).astype(np.uint8)
 
 
+_NOISE_AMPLITUDE = 4  # grey levels; zero-mean noise in [-4, 4]
+_NOISE_PAD = 61  # a prime, so per-frame offsets cycle slowly
+
+
 class TrackingRenderer:
     """Draws cubes over a fixed background. Holds only read-only state after construction."""
 
@@ -101,6 +105,13 @@ class TrackingRenderer:
         self.K = np.asarray(K, dtype=float)
         self.background = make_background(self.width, self.height, seed)
         self.background.setflags(write=False)
+        # Sensor noise: a real camera never delivers two identical frames, and its MJPG does not
+        # compress further. Fresh noise per frame costs ~6 ms at 720p, so a larger noise tile is
+        # read at a per-frame offset instead (~1 ms), which decorrelates consecutive frames as well.
+        rng = np.random.default_rng(seed + 7919)
+        tile = (self.height + _NOISE_PAD, self.width + _NOISE_PAD, 3)
+        self._noise_up = rng.integers(0, _NOISE_AMPLITUDE + 1, tile, dtype=np.uint8)
+        self._noise_down = rng.integers(0, _NOISE_AMPLITUDE + 1, tile, dtype=np.uint8)
 
     def project(self, pts: np.ndarray) -> np.ndarray:
         """Camera-frame points (n, 3) -> pixel coordinates (n, 2)."""
@@ -108,8 +119,11 @@ class TrackingRenderer:
         uv = pts[:, :2] / pts[:, 2:3]
         return uv * [self.K[0, 0], self.K[1, 1]] + [self.K[0, 2], self.K[1, 2]]
 
-    def render(self, cubes: Sequence[CubeView]) -> tuple[np.ndarray, list[CubeSeen]]:
-        """The frame (H, W, 3) BGR uint8 and, per cube (in the given order), what it shows."""
+    def render(self, cubes: Sequence[CubeView], noise_key: int | None = None) -> tuple[np.ndarray, list[CubeSeen]]:
+        """The frame (H, W, 3) BGR uint8 and, per cube (in the given order), what it shows.
+
+        noise_key: which sensor noise to add (e.g. the frame number); None for a noise-free frame.
+        """
         frame = self.background.copy()
         order = sorted(range(len(cubes)), key=lambda i: -float(cubes[i].p[2]))  # far to near
         for i in order:
@@ -120,7 +134,17 @@ class TrackingRenderer:
         for i in order:
             if cubes[i].occluded:
                 self._draw_occluder(frame, cubes[i])
+        if noise_key is not None:
+            self._add_noise(frame, noise_key)
         return frame, seen
+
+    def _add_noise(self, frame: np.ndarray, key: int) -> None:
+        h, w = self.height, self.width
+        a = (key * 7919) % (_NOISE_PAD * _NOISE_PAD)
+        b = (key * 104729 + 17) % (_NOISE_PAD * _NOISE_PAD)
+        ya, xa, yb, xb = a // _NOISE_PAD, a % _NOISE_PAD, b // _NOISE_PAD, b % _NOISE_PAD
+        cv2.add(frame, self._noise_up[ya : ya + h, xa : xa + w], dst=frame)
+        cv2.subtract(frame, self._noise_down[yb : yb + h, xb : xb + w], dst=frame)
 
     # ----- drawing --------------------------------------------------------------------------------
     def _inside(self, uv: np.ndarray) -> bool:
