@@ -95,6 +95,7 @@ def main() -> None:
         print(f"drops: {sum(s.drops for s in summaries)}")
         print(f"recorder (writer thread) CPU: {writer / recorded:.3f} CPU-s per recorded s")
         print(f"simulators (device threads, rendering + JPEG encoding + enqueue): {devices / recorded:.3f} CPU-s per recorded s")
+        print(f"other threads (OpenCV's worker pool for the simulators, main, control): {(total - writer - devices) / recorded:.3f} CPU-s per recorded s")
         print(f"whole process: {total / recorded:.3f} CPU-s per recorded s")
         print(f"written: {nbytes / recorded / 1e6:.2f} MB/s ({nbytes / 1e6:.0f} MB)")
         print("stop -> ready: " + ", ".join(f"{s * 1000:.1f} ms" for s in rec.stop_ready_s))

@@ -59,6 +59,8 @@ devices:
     fps: 60
     rotation: 0
 
+  # NOTE: the real glove driver is not written yet; a glove shows as disconnected with that
+  # reason while everything else records (see README, Status).
   # Gloves: bridge serial port (`ls -l /dev/serial/by-id/`) and each glove's serial number.
   - kind: glove
     name: left_glove

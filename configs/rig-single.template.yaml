@@ -62,6 +62,8 @@ devices:
     rotation: 0
     latency_ms: 30
 
+  # NOTE: the real glove and robot drivers are not written yet; such a device shows as
+  # disconnected with that reason while everything else records (see README, Status).
   # Glove: the bridge's serial port (`ls -l /dev/serial/by-id/`) and the glove's serial number
   # (printed inside the cuff and shown by the vendor's tool).
   - kind: glove
