@@ -80,6 +80,12 @@ def cmd_ctl(args: argparse.Namespace) -> int:
     return 0 if reply.get("ok") else 1
 
 
+def cmd_gui(args: argparse.Namespace) -> int:
+    from app.gui import run_gui
+
+    return run_gui(Path(args.config), Path(args.data_root) if args.data_root else None)
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.demo import run_demo
 
@@ -114,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--socket", help="control socket path")
     c.add_argument("--args", help='JSON object of arguments, e.g. \'{"episode_id": "..."}\'')
     c.set_defaults(func=cmd_ctl)
+
+    g = sub.add_parser("gui", help="the collector's window (needs the [gui] extra)")
+    g.add_argument("--config", required=True, help="rig config (YAML)")
+    g.add_argument("--data-root", help="override the config's data_root")
+    g.set_defaults(func=cmd_gui)
 
     d = sub.add_parser("demo", help="record simulated episodes and print what was written")
     d.add_argument("--config", default=str(REPO_CONFIGS / "sim-single.yaml"))

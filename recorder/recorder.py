@@ -17,6 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
+from devices import topics
 from devices.base import Device, Reading
 from devices.runner import DeviceHealth, DeviceRunner
 from recorder.cache import MessageCache, Stamped
@@ -27,6 +28,7 @@ from recorder.format.metadata import EpisodeMeta
 from recorder.format.writer import EpisodeFileWriter
 from recorder.recovery import RecoveryResult, recover_all
 from recorder.store import PARTIAL_SUFFIX, EpisodeStore, StoreError
+from recorder.tracking_monitor import TrackingMonitor, TrackingState
 
 log = logging.getLogger(__name__)
 SOFTWARE = "dexwild 0.1.0"
@@ -68,6 +70,7 @@ class EpisodeSummary:
     status: str
     drops: int
     stop_reason: str = ""
+    tracked_share: dict[str, float | None] = field(default_factory=dict)  # live check, per side
 
 
 @dataclass(frozen=True)
@@ -85,6 +88,8 @@ class RecorderStatus:
     last_episode: EpisodeSummary | None
     message: str  # the latest refusal or error, in plain words ("" when none)
     recovered: list[str]
+    tracking: TrackingState | None  # None on rigs without a tracking camera
+    deletable: str | None = None  # the episode "delete last" would move to the trash
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -125,6 +130,10 @@ class Recorder:
         self._recovered: list[RecoveryResult] = []
         self._count = 0
         self._free_gb = 0.0
+        has_tracking = any(t.topic == topics.TRACKING_IMAGE for d in devices for t in d.topics())
+        self.tracking = (
+            TrackingMonitor(lambda: self._latest.get(topics.TRACKING_IMAGE), tuple(settings.sides)) if has_tracking else None
+        )
         self.writer_native_id: int | None = None
         self.stop_ready_s: list[float] = []  # stop command -> ready, per episode (for benchmarks)
 
@@ -139,6 +148,8 @@ class Recorder:
         self._writer_thread.start()
         for r in self._runners:
             r.start()
+        if self.tracking is not None:
+            self.tracking.start()
         return self._recovered
 
     def close(self) -> None:
@@ -147,6 +158,8 @@ class Recorder:
                 self.stop()
             except CommandRefused:
                 pass
+        if self.tracking is not None:
+            self.tracking.stop()
         for r in self._runners:
             r.stop()
         self._quit.set()
@@ -250,6 +263,8 @@ class Recorder:
             last_episode=self._last,
             message=self._message,
             recovered=[r.reason for r in self._recovered],
+            tracking=self.tracking.state() if self.tracking is not None else None,
+            deletable=self._session_episodes[-1] if self._session_episodes and ep is None else None,
         )
 
     # ---- writer thread ---------------------------------------------------------------------
@@ -342,6 +357,8 @@ class Recorder:
         self._episode = _Active(episode_id, partial, writer, meta, start_ns)
         self._window = (start_ns, None)
         self._message = ""
+        if self.tracking is not None:
+            self.tracking.episode_started()
         return episode_id
 
     def _do_stop(self, reason: str) -> EpisodeSummary:
@@ -360,10 +377,13 @@ class Recorder:
             raise CommandRefused(self._message) from None
         self._window = None
         self._episode = None
+        share = self.tracking.episode_stopped() if self.tracking is not None else {}
         self._session_episodes.append(ep.episode_id)
         if ep.meta.location == self.settings.location:
             self._count += 1
-        self._last = EpisodeSummary(ep.episode_id, manifest.file, manifest.duration_s, STATUS_COMPLETE, manifest.drops, reason)
+        self._last = EpisodeSummary(
+            ep.episode_id, manifest.file, manifest.duration_s, STATUS_COMPLETE, manifest.drops, reason, share
+        )
         return self._last
 
     def _do_delete_last(self) -> str:

@@ -12,16 +12,21 @@ from devices.keyboard import KeyboardTrigger
 from recorder.triggers import TriggerMap
 
 
-@pytest.fixture(scope="module")
-def xvfb_display():
-    for tool in ("Xvfb", "xdotool"):
-        assert shutil.which(tool), f"{tool} is required (installed by .ci/run)"
-    display = ":87"
-    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", "800x600x24", "-nolisten", "tcp"],
+def start_xvfb(display: str, screen: str = "800x600x24") -> tuple[subprocess.Popen, str]:
+    """Start Xvfb on `display` and wait for its socket."""
+    proc = subprocess.Popen(["Xvfb", display, "-screen", "0", screen, "-nolisten", "tcp"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.monotonic() + 10
     while not os.path.exists(f"/tmp/.X11-unix/X{display[1:]}") and time.monotonic() < deadline:
         time.sleep(0.05)
+    return proc, display
+
+
+@pytest.fixture(scope="module")
+def xvfb_display():
+    for tool in ("Xvfb", "xdotool"):
+        assert shutil.which(tool), f"{tool} is required (installed by .ci/run)"
+    proc, display = start_xvfb(":87")
     old = os.environ.get("DISPLAY")
     os.environ["DISPLAY"] = display
     yield display

@@ -213,3 +213,29 @@ def test_full_queue_drops_are_counted_per_topic_and_reach_the_health_record(tmp_
     import json
 
     assert json.loads(metadata["health"]["/right/glove/skeleton"]) == {"count": 3, "mean_rate_hz": 3.0, "max_gap_ms": 0.0, "drops": 2}
+
+
+def test_live_tracking_check_follows_the_cube_being_hidden(single):
+    cam = next(d for d in single._devices if d.name == "tracking")
+
+    def wait_seen(expected: bool, timeout: float = 3.0) -> None:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            tr = single.status().tracking
+            if tr is not None and tr.seen["right"] == expected and tr.frame_age_s is not None:
+                return
+            time.sleep(0.05)
+        raise AssertionError(f"tracking never became seen={expected}: {single.status().tracking}")
+
+    cam.occlude("right", False)  # in view and unoccluded (the scene may otherwise hide it)
+    wait_seen(True)
+    assert single.status().tracking.markers["right"]  # real marker ids of the right cube
+    single.start()
+    time.sleep(1.0)
+    cam.occlude("right", True)
+    wait_seen(False)
+    time.sleep(1.0)
+    share = single.status().tracking.episode_share["right"]
+    summary = single.stop()
+    cam.occlude("right", None)
+    assert 0.2 < share < 0.8 and summary.tracked_share["right"] == pytest.approx(share, abs=0.15)

@@ -201,6 +201,22 @@ class SimTrackingCamera(SimDevice):
         self._calibration = CameraIntrinsics(
             width=width, height=height, K=K, D=(0.0, 0.0, 0.0, 0.0, 0.0), frame_id=topics.TRACKING_FRAME
         )
+        self._forced_occlusion: dict[str, bool] = {}
+
+    def occlude(self, side: str, occluded: bool | None) -> None:
+        """Force the occluder in front of a cube on (True) or off (False), or back to the scene (None).
+
+        A knob for tests and demos, like unplugging a cable; while it is set, frames are no longer a
+        pure function of scene time. Safe to call from any thread.
+        """
+        if side not in self.sides:
+            raise ValueError(f"{self.name}: no {side} cube in view (sides: {self.sides})")
+        forced = dict(self._forced_occlusion)
+        if occluded is None:
+            forced.pop(side, None)
+        else:
+            forced[side] = bool(occluded)
+        self._forced_occlusion = forced  # replaced whole: readers see the old or the new dict
 
     def topics(self) -> list[TopicInfo]:
         out = [
@@ -218,7 +234,10 @@ class SimTrackingCamera(SimDevice):
     def render(self, t: float) -> tuple[np.ndarray, list[dict]]:
         """The unrotated frame at scene time t and the per-side visibility records."""
         w = self.world
-        views = [CubeView(self._cubes[s], *w.cube_in_camera(s, t), w.occluded(s, t)) for s in self.sides]
+        forced = self._forced_occlusion
+        views = [
+            CubeView(self._cubes[s], *w.cube_in_camera(s, t), forced.get(s, w.occluded(s, t))) for s in self.sides
+        ]
         frame, seen = self.renderer.render(views, noise_key=int(round(t * self.fps)))
         records = [
             {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}

@@ -1,0 +1,77 @@
+"""`dexwild gui`: the collector's window on an in-process recorder (and its control socket)."""
+from __future__ import annotations
+
+import signal
+import sys
+from pathlib import Path
+
+from app.config import RigConfig, load_rig_config
+from app.wiring import build_recorder
+from app.yamlconfig import ConfigError
+from devices import topics
+from devices.config import PalmCameraConfig
+from recorder.control import ControlError, ControlServer
+
+
+def gui_settings(rig: RigConfig):
+    from ui.main_window import GuiSettings
+
+    return GuiSettings(
+        collectors=list(rig.session.collectors),
+        locations=list(rig.session.locations),
+        tasks=list(rig.session.tasks),
+        trigger_keys=dict(rig.triggers.keys),
+        debounce_s=rig.triggers.debounce_ms / 1000.0,
+        palm_rotations={topics.palm_image(d.side, d.role): d.rotation for d in rig.devices if isinstance(d, PalmCameraConfig)},
+        session_file=rig.data_root / ".gui-session.json",
+    )
+
+
+def _show_error(app, title: str, text: str) -> int:
+    from PySide6.QtWidgets import QMessageBox
+
+    QMessageBox.critical(None, title, text)
+    return 2
+
+
+def run_gui(config: Path, data_root: Path | None = None) -> int:
+    from PySide6.QtWidgets import QApplication
+
+    from ui.main_window import MainWindow
+
+    app = QApplication.instance() or QApplication(sys.argv[:1])
+    try:
+        rig = load_rig_config(config, data_root)
+    except ConfigError as e:
+        print(f"dexwild: error: {e}", file=sys.stderr)
+        return _show_error(app, "Configuration problem",
+                           f"The rig configuration has a problem:\n\n{e}\n\nAsk whoever set up this computer to fix it.")
+    recorder = build_recorder(rig)
+    recorder.open()
+    window = MainWindow(recorder, gui_settings(rig))
+    server = ControlServer(rig.recorder.control_socket, recorder, window.remote_quit.emit)
+    try:
+        server.start()
+    except ControlError as e:
+        window.close()
+        recorder.close()
+        print(f"dexwild: error: {e}", file=sys.stderr)
+        return _show_error(app, "Already running", f"{e}.\nClose the other recorder window first.")
+    keyboard = None
+    if rig.triggers.keyboard:
+        from devices.keyboard import KeyboardTrigger
+
+        keyboard = KeyboardTrigger(window.external_key.emit)  # pynput's thread -> GUI thread
+        keyboard.start()
+    window.quit_requested.connect(app.quit)
+    signal.signal(signal.SIGINT, lambda *_: app.quit())
+    signal.signal(signal.SIGTERM, lambda *_: app.quit())
+    window.show()
+    try:
+        return app.exec()
+    finally:
+        if keyboard is not None:
+            keyboard.stop()
+        window.close()
+        server.stop()
+        recorder.close()

@@ -1,0 +1,62 @@
+"""The real `dexwild gui` process on Xvfb (Qt's xcb platform), driven through its control socket,
+photographed with ImageMagick's `import` while recording. Set DEXWILD_UPDATE_DOCS=1 to keep the
+picture as docs/gui.png."""
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+import time
+
+import cv2
+import numpy as np
+import pytest
+
+from recorder.control import ControlError, send_command
+from tests.conftest import CONFIGS, REPO
+from tests.test_keyboard import start_xvfb
+
+
+def test_screenshot_of_the_main_window_while_recording(tmp_path):
+    for tool in ("Xvfb", "import"):
+        assert shutil.which(tool), f"{tool} is required (installed by .ci/run)"
+    xvfb, display = start_xvfb(":89", "800x480x24")
+    data = tmp_path / "d"
+    env = os.environ | {"DISPLAY": display, "QT_QPA_PLATFORM": "xcb", "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "app", "gui", "--config", str(CONFIGS / "sim-single.yaml"),
+                             "--data-root", str(data)], cwd=REPO, env=env,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sock = data / "control.sock"
+    try:
+        deadline = time.monotonic() + 30
+        status = None
+        while time.monotonic() < deadline:
+            try:
+                status = send_command(sock, "status")["status"]
+                if all(d["state"] == "ok" for d in status["devices"]):
+                    break
+            except ControlError:
+                pass
+            assert proc.poll() is None, proc.stdout.read()
+            time.sleep(0.2)
+        assert status is not None, "the GUI never answered on its control socket"
+        assert send_command(sock, "start")["ok"]
+        time.sleep(2.5)
+        shot = tmp_path / "gui.png"
+        subprocess.run(["import", "-window", "root", str(shot)], check=True, env=env, timeout=30)
+        assert send_command(sock, "stop")["ok"]
+        assert send_command(sock, "quit")["ok"]
+        assert proc.wait(20) == 0
+    finally:
+        proc.kill()
+        xvfb.terminate()
+        xvfb.wait(5)
+    img = cv2.imread(str(shot))
+    assert img.shape[:2] == (480, 800)
+    assert img.std() > 20  # a drawn window, not an empty screen
+    red = np.all(np.abs(img.astype(int) - [0, 0, 213]) < 30, axis=2).mean()  # the recording bar (#d50000)
+    assert red > 0.01, f"recording indicator not visible ({red:.3%} red pixels)"
+    assert len(list(data.glob("*/*.mcap"))) == 1
+    if os.environ.get("DEXWILD_UPDATE_DOCS") == "1":
+        shutil.copy(shot, REPO / "docs" / "gui.png")

@@ -1,0 +1,169 @@
+"""The main window's parts; each one is updated from a recorder status snapshot, nothing else."""
+from __future__ import annotations
+
+from PySide6.QtCore import Qt
+from PySide6.QtGui import QImage, QPixmap
+from PySide6.QtWidgets import QFrame, QGridLayout, QHBoxLayout, QLabel, QVBoxLayout, QWidget
+
+from devices.runner import DeviceHealth
+from recorder.tracking_monitor import TrackingState
+from ui import style
+
+
+def _coloured(label: QLabel, colour: str) -> None:
+    label.setStyleSheet(f"background: {colour}; color: white; border-radius: 6px; padding: 4px;")
+
+
+class DeviceTile(QFrame):
+    """One sensor: the whole tile takes the state's colour; name, state word, measured/expected rate."""
+
+    def __init__(self, name: str, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.device = name
+        self.state = ""
+        self.setObjectName("tile")
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(6, 3, 6, 3)
+        lay.setSpacing(0)
+        self.name_label = QLabel(style.human_name(name))
+        self.name_label.setWordWrap(True)
+        self.setMaximumWidth(120)
+        self.state_label = QLabel()
+        self.rate_label = QLabel()
+        for w in (self.name_label, self.state_label, self.rate_label):
+            lay.addWidget(w)
+
+    def update_health(self, h: DeviceHealth) -> None:
+        if h.state != self.state:
+            self.state = h.state
+            self.state_label.setText(style.STATE_WORDS.get(h.state, h.state.upper()))
+            colour = style.STATE_COLOURS.get(h.state, style.LOST)
+            self.setStyleSheet(f"QFrame#tile {{ background: {colour}; border-radius: 6px; }} "
+                               "QFrame#tile QLabel { color: white; }")
+        self.rate_label.setText(f"{h.rate_hz:.0f} / {h.expected_hz:.0f} Hz")
+
+
+class DeviceTiles(QWidget):
+    def __init__(self, names: list[str], columns: int = 3, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        grid = QGridLayout(self)
+        grid.setContentsMargins(0, 0, 0, 0)
+        grid.setSpacing(4)
+        grid.setAlignment(Qt.AlignLeft | Qt.AlignTop)
+        self.tiles = {n: DeviceTile(n) for n in names}
+        for i, tile in enumerate(self.tiles.values()):
+            grid.addWidget(tile, i // columns, i % columns)
+
+    def update_health(self, devices: list[DeviceHealth]) -> None:
+        for h in devices:
+            if h.name in self.tiles:
+                self.tiles[h.name].update_health(h)
+
+
+class RecordingIndicator(QLabel):
+    """Unmistakable: a red bar with elapsed time while recording, grey READY otherwise."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setAlignment(Qt.AlignCenter)
+        self.setMinimumHeight(56)
+        self.recording = None
+        self.show_state(False, 0.0)
+
+    def show_state(self, recording: bool, elapsed_s: float) -> None:
+        if recording:
+            m, s = divmod(elapsed_s, 60)
+            self.setText(f"\u25cf REC  {int(m):02d}:{s:04.1f}")
+        else:
+            self.setText("READY")
+        if recording != self.recording:
+            self.recording = recording
+            colour = style.REC if recording else style.IDLE
+            self.setStyleSheet(f"background: {colour}; color: white; font-size: {style.BIG_FONT_PT}pt; "
+                               "font-weight: bold; border-radius: 8px;")
+
+
+class TrackingPanel(QWidget):
+    """Per hand: is the wrist cube seen right now, and the share of this episode it was seen."""
+
+    def __init__(self, sides: list[str], parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        lay = QVBoxLayout(self)
+        lay.setContentsMargins(0, 0, 0, 0)
+        self.seen: dict[str, bool | None] = {s: None for s in sides}
+        self.labels: dict[str, QLabel] = {}
+        self.shares: dict[str, QLabel] = {}
+        for s in sides:
+            row = QHBoxLayout()
+            self.labels[s] = QLabel()
+            self.labels[s].setMinimumHeight(36)
+            self.shares[s] = QLabel()
+            self.shares[s].setStyleSheet("font-size: 10pt;")
+            row.addWidget(self.labels[s])
+            row.addWidget(self.shares[s], 1)
+            lay.addLayout(row)
+        self.warning = QLabel()
+        self.warning.setWordWrap(True)
+        self.warning.setStyleSheet(f"color: {style.LOST}; font-weight: bold;")
+        lay.addWidget(self.warning)
+
+    def update_state(self, st: TrackingState | None, recording: bool) -> None:
+        low = []
+        for side, label in self.labels.items():
+            seen = bool(st and st.seen.get(side)) and st.frame_age_s is not None and st.frame_age_s < 1.0
+            if seen != self.seen[side]:
+                self.seen[side] = seen
+                label.setText(f"{side.capitalize()} cube: {'TRACKED' if seen else 'NOT SEEN'}")
+                _coloured(label, style.OK if seen else style.LOST)
+            share = st.episode_share.get(side) if (st and recording) else None
+            self.shares[side].setText("" if share is None else f"tracked {share:.0%} of this episode")
+            if share is not None and share < style.TRACKED_SHARE_NEEDED:
+                low.append(side)
+        self.warning.setText(
+            f"Cube tracked under {style.TRACKED_SHARE_NEEDED:.0%} of this episode ({', '.join(low)}): keep the wrist "
+            "cube facing the tracking camera, or the episode will be rejected." if low else ""
+        )
+
+
+class ImageView(QLabel):
+    """Shows an RGB numpy image (already decoded and scaled off the GUI thread)."""
+
+    def __init__(self, w: int, h: int, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.setFixedSize(w, h)
+        self.setAlignment(Qt.AlignCenter)
+        self.setStyleSheet("background: #263238; color: #b0bec5;")
+        self.setText("no image")
+        self.shown = 0  # frames shown (tests check previews are live)
+
+    def show_rgb(self, rgb) -> None:
+        h, w = rgb.shape[:2]
+        img = QImage(rgb.data, w, h, 3 * w, QImage.Format_RGB888)
+        self.setPixmap(QPixmap.fromImage(img).scaled(self.width(), self.height(), Qt.KeepAspectRatio))
+        self.shown += 1
+
+
+class Banners(QWidget):
+    """Plain-language problems with what to do, most serious first."""
+
+    def __init__(self, parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self._lay = QVBoxLayout(self)
+        self._lay.setContentsMargins(0, 0, 0, 0)
+        self.texts: list[str] = []
+
+    def set_banners(self, items: list[tuple[str, str]]) -> None:
+        texts = [t for _, t in items]
+        if texts == self.texts:
+            return
+        self.texts = texts
+        while self._lay.count():
+            w = self._lay.takeAt(0).widget()
+            w.deleteLater()
+        for colour, text in items:
+            b = QLabel(text)
+            b.setObjectName("banner")
+            b.setWordWrap(True)
+            b.setStyleSheet(f"background: {colour};")
+            self._lay.addWidget(b)
+        self.setVisible(bool(items))
