@@ -27,11 +27,19 @@ def gui_settings(rig: RigConfig):
     )
 
 
-def _show_error(app, title: str, text: str) -> int:
-    from PySide6.QtWidgets import QMessageBox
+def _show_problem(app, title: str, text: str) -> int:
+    from ui.error_window import ProblemWindow
 
-    QMessageBox.critical(None, title, text)
+    window = ProblemWindow(title, text)
+    window.show()
+    app.exec()
     return 2
+
+
+def config_problem_text(error: ConfigError) -> str:
+    return (f"The rig configuration cannot be used: {error.problem} (file {error.file}, line {error.line}"
+            f"{', setting ' + error.field if error.field else ''}). Ask whoever set up this computer to fix it; "
+            "nothing was recorded.")
 
 
 def run_gui(config: Path, data_root: Path | None = None) -> int:
@@ -44,8 +52,7 @@ def run_gui(config: Path, data_root: Path | None = None) -> int:
         rig = load_rig_config(config, data_root)
     except ConfigError as e:
         print(f"dexwild: error: {e}", file=sys.stderr)
-        return _show_error(app, "Configuration problem",
-                           f"The rig configuration has a problem:\n\n{e}\n\nAsk whoever set up this computer to fix it.")
+        return _show_problem(app, "Configuration problem", config_problem_text(e))
     recorder = build_recorder(rig)
     recorder.open()
     window = MainWindow(recorder, gui_settings(rig))
@@ -56,7 +63,7 @@ def run_gui(config: Path, data_root: Path | None = None) -> int:
         window.close()
         recorder.close()
         print(f"dexwild: error: {e}", file=sys.stderr)
-        return _show_error(app, "Already running", f"{e}.\nClose the other recorder window first.")
+        return _show_problem(app, "Already running", f"{e}. Close the other recorder window first.")
     keyboard = None
     if rig.triggers.keyboard:
         from devices.keyboard import KeyboardTrigger

@@ -44,6 +44,7 @@ class TrackingMonitor:
         self._counts: dict[str, list[int]] | None = None  # per side [seen, analysed] while recording
         self._last_log_ns = 0
         self._check_times: list[float] = []
+        self.native_id: int | None = None  # for per-thread CPU accounting in benchmarks
 
     def start(self) -> None:
         self._thread.start()
@@ -67,6 +68,7 @@ class TrackingMonitor:
             return self._state
 
     def _run(self) -> None:
+        self.native_id = threading.get_native_id()
         while not self._stop.wait(self._period):
             item = self._latest()
             if item is None or item.log_time_ns == self._last_log_ns:

@@ -153,3 +153,39 @@ def test_the_gui_stays_responsive_while_a_device_hangs(qtbot, gui):
     finally:
         release.set()
         palm.sample = original
+
+
+def test_config_problem_is_a_plain_banner_not_a_traceback(qtbot, tmp_path):
+    from app.gui import config_problem_text
+    from app.yamlconfig import ConfigError
+    from ui.error_window import ProblemWindow
+
+    bad = tmp_path / "rig.yaml"
+    bad.write_text((CONFIGS / "sim-single.yaml").read_text().replace("fps: 120", "fps: fast"))
+    with pytest.raises(ConfigError) as err:
+        load_rig_config(bad)
+    window = ProblemWindow("Configuration problem", config_problem_text(err.value))
+    qtbot.addWidget(window)
+    window.show()
+    [text] = window.banners.texts
+    assert "expected a number" in text and "devices[2].fps" in text and str(bad) in text
+    assert "Traceback" not in text
+
+
+@pytest.mark.parametrize("config", ["sim-single.yaml", "sim-bimanual.yaml", "sim-robot.yaml"])
+def test_layout_fits_an_800x480_touchscreen(qtbot, tmp_path, config):
+    rig = load_rig_config(CONFIGS / config, tmp_path / "data")
+    rec = build_recorder(rig)
+    rec.open()
+    try:
+        window = MainWindow(rec, gui_settings(rig))
+        qtbot.addWidget(window)
+        window.show()
+        qtbot.waitUntil(lambda: all(t.state == "ok" for t in window.tiles.tiles.values()), timeout=10_000)
+        qtbot.wait(200)
+        hint = window.minimumSizeHint()
+        assert hint.width() <= 800 and hint.height() <= 480, hint
+        assert window.start_stop.height() >= 64 and window.delete_button.height() >= 64
+        window.close()
+    finally:
+        rec.close()

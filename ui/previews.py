@@ -37,6 +37,7 @@ class PreviewWorker:
         self._seen: dict[str, int] = {}
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="gui-previews", daemon=True)
+        self.native_id: int | None = None
 
     def start(self) -> None:
         self._thread.start()
@@ -53,6 +54,7 @@ class PreviewWorker:
         return item
 
     def _run(self) -> None:
+        self.native_id = threading.get_native_id()
         while not self._stop.wait(self._period):
             images = dict(self.images)
             for topic, rotation in self._palm.items():
