@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import logging
 import sys
 from pathlib import Path
@@ -86,10 +87,43 @@ def cmd_gui(args: argparse.Namespace) -> int:
     return run_gui(Path(args.config), Path(args.data_root) if args.data_root else None)
 
 
+def cmd_store(args: argparse.Namespace) -> int:
+    from trainer.store import RawStore
+
+    src = Path(args.data_root)
+    if not src.is_dir():
+        raise UsageError(f"{src}: no such data folder")
+    report = RawStore(Path(args.store)).import_recorder_data(src)
+    print(f"imported {len(report.imported)}, already there {len(report.already_there)}, failed {len(report.failed)}")
+    for name, reason in report.failed.items():
+        print(f"  {name}: {reason}")
+    return 1 if report.failed else 0
+
+
+def load_process_config(path: Path | None):
+    from app.yamlconfig import load_yaml_dataclass
+    from trainer.process.config import ProcessConfig
+
+    return load_yaml_dataclass(ProcessConfig, path) if path else ProcessConfig()
+
+
+def cmd_process(args: argparse.Namespace) -> int:
+    from app.report import process_summary
+    from trainer.process.runner import process_store
+
+    store = Path(args.store)
+    if not (store / "raw").is_dir():
+        raise UsageError(f"{store}: not a store (no raw/ folder); fill it with `dexwild store import`")
+    config = load_process_config(Path(args.config) if args.config else None)
+    summary = process_store(store, config, workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress)
+    print(process_summary(summary))
+    return 0
+
+
 def cmd_demo(args: argparse.Namespace) -> int:
     from app.demo import run_demo
 
-    return run_demo(Path(args.config), Path(args.data_root), args.episodes, args.duration)
+    return run_demo(Path(args.config), Path(args.data_root), Path(args.store), args.episodes, args.duration)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -121,6 +155,21 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--args", help='JSON object of arguments, e.g. \'{"episode_id": "..."}\'')
     c.set_defaults(func=cmd_ctl)
 
+    st = sub.add_parser("store", help="the server-side raw store")
+    st.add_argument("action", choices=["import"])
+    st.add_argument("data_root", help="a recorder's data folder")
+    st.add_argument("--store", required=True, help="the store folder")
+    st.set_defaults(func=cmd_store)
+
+    pr = sub.add_parser("process", help="raw episodes -> training datasets (tracking, filters, retargeting)")
+    pr.add_argument("--store", required=True)
+    pr.add_argument("--config", help="processing config (YAML), e.g. configs/process.yaml")
+    pr.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                    help="local Ray workers (default: one per core; 0: no Ray, one episode after another)")
+    pr.add_argument("--ray-address", help="an existing Ray cluster, e.g. ray://head:10001")
+    pr.add_argument("--no-progress", action="store_true")
+    pr.set_defaults(func=cmd_process)
+
     g = sub.add_parser("gui", help="the collector's window (needs the [gui] extra)")
     g.add_argument("--config", required=True, help="rig config (YAML)")
     g.add_argument("--data-root", help="override the config's data_root")
@@ -129,6 +178,7 @@ def build_parser() -> argparse.ArgumentParser:
     d = sub.add_parser("demo", help="record simulated episodes and print what was written")
     d.add_argument("--config", default=str(REPO_CONFIGS / "sim-single.yaml"))
     d.add_argument("--data-root", default="demo-data")
+    d.add_argument("--store", default="demo-store", help="where the demo's episodes are imported and processed")
     d.add_argument("--episodes", type=int, default=3)
     d.add_argument("--duration", type=float, default=5.0)
     d.set_defaults(func=cmd_demo)

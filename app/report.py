@@ -39,3 +39,29 @@ def episode_files_table(entries: list[StoredEpisode]) -> str:
                 f"sha256 {m.sha256[:12]}  drops {m.drops}")
         blocks.append(head + "\n" + _table(rows, ["topic", "count", "rate Hz", "drops", "max gap ms"]))
     return "\n\n".join(blocks) if blocks else "(no episodes)"
+
+
+def process_summary(summary) -> str:
+    """What `dexwild process` prints: kept / rejected with reasons, error figures, datasets, report."""
+    lines = [f"processed {summary.processed} episodes ({summary.skipped} unchanged, from the cache): "
+             f"{len(summary.kept)} kept, {len(summary.rejected)} rejected"]
+    for eid, reasons in summary.rejected.items():
+        lines.append(f"  rejected {eid}: {'; '.join(reasons)}")
+    rows = []
+    for eid, r in summary.outcomes.items():
+        tr = r.get("truth", {}).get("tracking", {})
+        rt = r["stats"].get("retarget_tip_error_mm", {})
+        for side in r["stats"].get("sides", []):
+            if side in tr or side in rt:
+                t = tr.get(side)
+                rows.append([eid, side,
+                             f"{t['rot_deg_median']:.2f} / {t['rot_deg_p95']:.2f}" if t else "-",
+                             f"{t['trans_mm_median']:.2f} / {t['trans_mm_p95']:.2f}" if t else "-",
+                             f"{rt[side]['median']:.2f} / {rt[side]['p95']:.2f}" if side in rt else "-"])
+    if rows:
+        lines += ["", _table(rows, ["episode", "side", "track rot deg med/p95", "track mm med/p95", "retarget tip mm med/p95"])]
+    for d in summary.datasets:
+        lines.append(f"dataset {d.path}: {d.episodes} episodes, {d.steps} steps, action {d.action_dim}-D, state {d.state_dim}-D")
+    if summary.report:
+        lines.append(f"report: {summary.report}")
+    return "\n".join(lines)

@@ -1,0 +1,153 @@
+"""The processing pipeline end to end on simulated episodes: import, track, filter, retarget, align,
+write datasets, report; bad files, Ray vs serial, incremental reruns."""
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zarr
+
+from app.config import load_rig_config
+from app.wiring import build_devices, recorder_settings
+from recorder.format.manifest import read_manifest, write_manifest
+from recorder.simulate import simulate_episodes
+from trainer.process.config import ProcessConfig
+from trainer.process.runner import process_store
+from trainer.store import RawStore, sha256_file
+from tests.conftest import CONFIGS
+
+
+def _simulate(root: Path, config: str, episodes: int, seconds: float, **sim) -> None:
+    rig = load_rig_config(CONFIGS / config, root)
+    for k, v in sim.items():
+        setattr(rig.simulation, k, v)
+    simulate_episodes(recorder_settings(rig), build_devices(rig), episodes, seconds)
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory) -> Path:
+    """A recorder data folder: 2 good human episodes, 1 heavily occluded, 2 robot episodes."""
+    root = tmp_path_factory.mktemp("recorded")
+    _simulate(root, "sim-single.yaml", 2, 6.0)
+    _simulate(root, "sim-single.yaml", 1, 6.0, occlusion_share=0.7, seed=5)
+    _simulate(root, "sim-robot.yaml", 2, 4.0)
+    return root
+
+
+@pytest.fixture(scope="module")
+def processed(recorded, tmp_path_factory):
+    store = tmp_path_factory.mktemp("store")
+    report = RawStore(store).import_recorder_data(recorded)
+    assert len(report.imported) == 5 and not report.failed
+    _add_bad_files(store)
+    summary = process_store(store, ProcessConfig(), workers=0, progress=False)
+    return store, summary
+
+
+def _add_bad_files(store: Path) -> None:
+    """A truncated, an empty and a garbage episode, each with a manifest that matches its bytes."""
+    good = RawStore(store).episodes()[0]
+    folder = good.path.parent
+    data = good.path.read_bytes()
+    for name, content in (("trunc-001", data[: len(data) // 3]), ("empty-001", b""), ("junk-001", b"\x89junk" * 999)):
+        f = folder / f"{name}.mcap"
+        f.write_bytes(content)
+        m = read_manifest(good.path.with_suffix(".json"))
+        m.episode_id, m.file, m.sha256, m.bytes = name, f.name, sha256_file(f), len(content)
+        write_manifest(f.with_suffix(".json"), m)
+
+
+def test_kept_rejected_and_reasons(processed):
+    store, summary = processed
+    rejected = summary.rejected
+    kept = summary.kept
+    assert len(kept) == 4, summary.outcomes  # 2 human + 2 robot
+    occluded = [eid for eid, r in summary.outcomes.items() if r["stats"].get("tracked_share", {}).get("right", 1) < 0.75]
+    assert len(occluded) == 1 and "wrist tracked in only" in rejected[occluded[0]][0]
+    for bad in ("trunc-001", "empty-001", "junk-001"):
+        assert rejected[bad] and rejected[bad][0].startswith("corrupt or truncated file"), rejected[bad]
+    # Rejected episodes stay in the raw store.
+    assert len(list((store / "raw").rglob("*.mcap"))) == 8
+
+
+def test_tracking_and_retargeting_errors_against_truth(processed):
+    _, summary = processed
+    human = [r for r in summary.outcomes.values() if r["status"] == "kept" and r["stats"]["embodiment"] == "human"]
+    assert len(human) == 2
+    for r in human:
+        tr = r["truth"]["tracking"]["right"]
+        assert tr["rot_deg_median"] < 1.0 and tr["trans_mm_median"] < 3.0, tr
+        assert r["stats"]["retarget_tip_error_mm"]["right"]["median"] < 20.0
+
+
+def test_dataset_reads_back_with_the_documented_layout(processed):
+    store, summary = processed
+    human = zarr.open_group(str(store / "datasets" / "human-right.zarr"), mode="r")
+    robot = zarr.open_group(str(store / "datasets" / "robot-right.zarr"), mode="r")
+    for root, n_episodes in ((human, 2), (robot, 2)):
+        attrs = root.attrs
+        assert attrs["format"] == "dexwild-dataset" and attrs["hand"] == "leap_v2" and len(attrs["joint_names"]) == 17
+        ends = root["meta"]["episode_ends"][:]
+        n = int(ends[-1])
+        assert len(ends) == n_episodes == len(attrs["episode_ids"])
+        action, state = root["data"]["action"], root["data"]["state"]
+        assert action.shape == (n, 26) and state.shape == (n, 3)
+        assert root["data"]["ee_pose"].shape == (n, 9) and root["data"]["hand_joints"].shape == (n, 17)
+        valid = root["data"]["valid"][:]
+        assert valid.mean() > 0.95
+        t = root["data"]["t_ns"][:]
+        assert np.all(np.diff(t[: ends[0]]) == pytest.approx(1e9 / 30, abs=1))
+        norm = attrs["normalization"]
+        assert len(norm["action"]["mean"]) == 26 and len(norm["state"]["std"]) == 3
+        for cam in attrs["cameras"]:
+            offsets = root["images"][cam]["offsets"][:]
+            assert len(offsets) == n + 1
+            i = int(np.flatnonzero(valid)[n // 2])
+            jpeg = root["images"][cam]["data"][int(offsets[i]) : int(offsets[i + 1])]
+            img = cv2.imdecode(np.asarray(jpeg, np.uint8), cv2.IMREAD_COLOR)
+            assert img.shape == (224, 224, 3)
+        # Robot joints come from the robot stream, within the hand's limits.
+    joints = robot["data"]["hand_joints"][:]
+    assert np.ptp(joints, axis=0).max() > 0.1
+    assert summary.report.exists() and "Processing report" in summary.report.read_text()
+    assert (summary.report.parent / "tracked_share.png").exists()
+
+
+def test_rerun_is_incremental(processed):
+    store, first = processed
+    again = process_store(store, ProcessConfig(), workers=0, progress=False)
+    assert again.processed == 0 and again.skipped == len(first.outcomes)
+    assert again.kept == first.kept
+
+
+def test_two_ray_workers_equal_the_serial_run(processed, tmp_path):
+    store, _ = processed
+    other = tmp_path / "store2"
+    shutil.copytree(store / "raw", other / "raw")
+    summary = process_store(other, ProcessConfig(), workers=2, progress=False)
+    assert summary.processed == 8
+    for name in ("human-right.zarr", "robot-right.zarr"):
+        a = zarr.open_group(str(store / "datasets" / name), mode="r")
+        b = zarr.open_group(str(other / "datasets" / name), mode="r")
+        for key in ("action", "state", "ee_pose", "hand_joints", "valid", "t_ns"):
+            np.testing.assert_array_equal(a["data"][key][:], b["data"][key][:])
+        for cam in a.attrs["cameras"]:
+            np.testing.assert_array_equal(a["images"][cam]["data"][:], b["images"][cam]["data"][:])
+
+
+def test_import_verifies_checksums_and_is_idempotent(recorded, tmp_path):
+    data = tmp_path / "rec"
+    shutil.copytree(recorded, data)
+    victim = sorted(data.glob("*/*.mcap"))[0]
+    raw = bytearray(victim.read_bytes())
+    raw[len(raw) // 2] ^= 0xFF
+    victim.write_bytes(bytes(raw))
+    store = RawStore(tmp_path / "store")
+    report = store.import_recorder_data(data)
+    assert len(report.imported) == 4 and list(report.failed) == [victim.name]
+    assert "does not match its manifest" in report.failed[victim.name]
+    again = store.import_recorder_data(data)
+    assert not again.imported and len(again.already_there) == 4

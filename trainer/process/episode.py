@@ -1,0 +1,206 @@
+"""One episode from raw MCAP to aligned arrays at the policy rate, or a rejection with reasons.
+
+Steps: read the streams (through recorder.format) -> wrist tracking (human) or robot EE stream ->
+filters -> fill tracking gaps -> retarget the glove (human) or take the robot's joints -> align at
+the policy rate -> palm images at 224 x 224. Dataset-wide steps (percentile clipping, smoothing,
+state/action layout) come later, in trainer.process.dataset. Simulated truth is never read here.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from devices import topics as T
+from devices.samples import JointPositions, JpegImage, Pose, Skeleton
+from recorder.format.hardware import joint_names
+from recorder.format.reader import EpisodeReader, EpisodeReadError
+from trainer.hands.kinematics import HandModel
+from trainer.process.align import interp_linear, interp_poses, nearest_within, policy_times
+from trainer.process.config import ProcessConfig
+from trainer.process.images import pack, policy_image
+from trainer.process.retarget import Retargeter
+from trainer.process.tracking import track_reader
+from trainer.process.trajectory import fill_gaps
+
+KEPT, REJECTED = "kept", "rejected"
+
+
+@dataclass
+class EpisodeOutcome:
+    episode_id: str
+    status: str  # kept | rejected
+    reasons: list[str] = field(default_factory=list)
+    stats: dict[str, Any] = field(default_factory=dict)  # what the report shows
+    arrays: dict[str, np.ndarray] = field(default_factory=dict)  # t, valid, p, quat, joints (steps x sides x ...)
+    images: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)  # camera -> packed JPEGs
+    tracks: dict[str, Any] = field(default_factory=dict)  # side -> WristTrack (for error reports; not stored)
+
+
+@dataclass
+class _Streams:
+    cameras: dict[str, tuple[list[int], list[bytes], int]] = field(default_factory=dict)  # name -> t, jpeg, rotation
+    glove: dict[str, tuple[list[int], list[np.ndarray]]] = field(default_factory=dict)
+    ee: dict[str, tuple[list[int], list[np.ndarray], list[np.ndarray]]] = field(default_factory=dict)
+    joints: dict[str, tuple[list[int], list[np.ndarray], tuple[str, ...]]] = field(default_factory=dict)
+
+
+def _read_streams(reader: EpisodeReader) -> _Streams:
+    """Palm images, glove skeletons, robot poses and joints, by capture time (publish_time)."""
+    meta = reader.meta
+    rotations = {
+        T.palm_image(d.get("side", ""), d.get("role", "")): int(d.get("rotation", 0))
+        for d in meta.devices.values() if d.get("kind") == "palm_camera"
+    }
+    wanted = set()
+    for side in meta.sides:
+        wanted |= {T.palm_image(side, r) for r in ("thumb", "pinky")}
+        wanted |= {T.glove_skeleton(side), T.robot_ee_pose(side), T.robot_hand_joints(side)}
+    wanted &= set(reader.topic_counts())
+    s = _Streams()
+    for m in reader.messages(sorted(wanted)):
+        parts = m.topic.strip("/").split("/")
+        side, t = parts[0], m.publish_time_ns
+        if isinstance(m.payload, JpegImage):
+            name = f"{side}_palm_{parts[2]}"
+            entry = s.cameras.setdefault(name, ([], [], rotations.get(m.topic, 0)))
+            entry[0].append(t)
+            entry[1].append(m.payload.data)
+        elif isinstance(m.payload, Skeleton):
+            g = s.glove.setdefault(side, ([], []))
+            g[0].append(t)
+            g[1].append(m.payload.positions)
+        elif isinstance(m.payload, Pose):
+            e = s.ee.setdefault(side, ([], [], []))
+            e[0].append(t)
+            e[1].append(m.payload.position)
+            e[2].append(m.payload.orientation)
+        elif isinstance(m.payload, JointPositions):
+            j = s.joints.setdefault(side, ([], [], m.payload.names))
+            j[0].append(t)
+            j[1].append(m.payload.positions)
+    return s
+
+
+def _reject(outcome: EpisodeOutcome, reason: str) -> EpisodeOutcome:
+    outcome.status = REJECTED
+    outcome.reasons.append(reason)
+    return outcome
+
+
+def process_episode(path: Path, config: ProcessConfig) -> EpisodeOutcome:
+    """Never raises for bad data: a file that cannot be used comes back rejected with the reason."""
+    out = EpisodeOutcome(episode_id=Path(path).name.split(".mcap")[0], status=KEPT)
+    try:
+        with EpisodeReader(path) as reader:
+            return _process(reader, config, out)
+    except EpisodeReadError as e:
+        return _reject(out, f"corrupt or truncated file: {e}")
+    except (ValueError, KeyError, IndexError) as e:  # malformed streams of a foreign or damaged file
+        return _reject(out, f"unusable data: {type(e).__name__}: {e}")
+
+
+def _process(reader: EpisodeReader, config: ProcessConfig, out: EpisodeOutcome) -> EpisodeOutcome:
+    meta = reader.meta
+    out.episode_id = meta.episode_id
+    sides = sorted(meta.sides)
+    start, end = reader.time_range_ns()
+    duration = (end - start) / 1e9
+    out.stats.update(embodiment=meta.embodiment, sides=sides, task=meta.task, collector=meta.collector,
+                     location=meta.location, duration_s=round(duration, 3))
+    if duration < config.filters.min_duration_s:
+        return _reject(out, f"too short: {duration:.1f} s < {config.filters.min_duration_s} s")
+    streams = _read_streams(reader)
+    f = config.filters
+    poses: dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}  # side -> t, p, quat (gap-filled, known only)
+    joints: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    if meta.embodiment == "human":
+        tracks = track_reader(reader, sides, config.tracking)
+        out.tracks = tracks
+        out.stats["tracked_share"] = {}
+        for side in sides:
+            tr = tracks[side]
+            share = float(np.mean(tr.valid)) if len(tr.valid) else 0.0
+            out.stats["tracked_share"][side] = round(share, 4)
+            if share < f.min_tracked_share:
+                out.reasons.append(f"wrist tracked in only {share:.0%} of the episode ({side}; needs {f.min_tracked_share:.0%})")
+                continue
+            p, q, known = fill_gaps(tr.t_ns, tr.p, tr.quat, tr.valid)
+            poses[side] = (tr.t_ns[known], p[known], q[known])
+        out.stats["retarget_tip_error_mm"] = {}
+        for side in sides:
+            if side not in streams.glove:
+                out.reasons.append(f"no glove data ({side})")
+                continue
+            t = np.asarray(streams.glove[side][0], np.int64)
+            gap = float(np.max(np.diff(np.concatenate([[start], t, [end]])))) / 1e9
+            if gap > f.max_glove_gap_s:
+                out.reasons.append(f"glove dropouts: {gap:.2f} s without glove data ({side})")
+                continue
+            retargeter = Retargeter(HandModel.load(config.hand, side), config.retarget)
+            res = retargeter.retarget(np.stack(streams.glove[side][1]))
+            err = np.asarray(res.tip_error_m) * 1000
+            out.stats["retarget_tip_error_mm"][side] = {"median": round(float(np.median(err)), 3),
+                                                       "p95": round(float(np.percentile(err, 95)), 3)}
+            joints[side] = (t, np.asarray(res.q))
+    else:
+        names = joint_names(config.hand)
+        for side in sides:
+            if side not in streams.ee or side not in streams.joints:
+                out.reasons.append(f"no robot end-effector pose or hand joints ({side})")
+                continue
+            t, p, q = streams.ee[side]
+            poses[side] = (np.asarray(t, np.int64), np.stack(p), np.stack(q))
+            jt, jq, jnames = streams.joints[side]
+            if tuple(jnames) != tuple(names):
+                order = [list(jnames).index(n) for n in names]  # KeyError-free: ValueError if missing
+                jq = [np.asarray(v)[order] for v in jq]
+            joints[side] = (np.asarray(jt, np.int64), np.stack(jq))
+    for side, (_, p, _) in poses.items():
+        extent = float(np.ptp(p, axis=0).max()) if len(p) else 0.0
+        if extent < f.min_motion_m:
+            out.reasons.append(f"no motion: the wrist moved {extent * 100:.1f} cm ({side}; needs {f.min_motion_m * 100:.0f} cm)")
+    if out.reasons:
+        out.status = REJECTED
+        return out
+    return _align(streams, sides, poses, joints, config, out)
+
+
+def _align(streams: _Streams, sides: list[str], poses, joints, config: ProcessConfig, out: EpisodeOutcome) -> EpisodeOutcome:
+    cams = sorted(streams.cameras)
+    ranges = [(v[0][0], v[0][-1]) for v in poses.values()] + [(v[0][0], v[0][-1]) for v in joints.values()]
+    ranges += [(streams.cameras[c][0][0], streams.cameras[c][0][-1]) for c in cams]
+    t0, t1 = max(r[0] for r in ranges), min(r[1] for r in ranges)
+    steps = policy_times(int(t0), int(t1), config.policy_hz)
+    valid = np.ones(len(steps), bool)
+    P, Q, J = [], [], []
+    for side in sides:
+        pt, pp, pq = poses[side]
+        p, q, ok_p = interp_poses(pt, pp, pq, steps)
+        jt, jq = joints[side]
+        j, ok_j = interp_linear(jt, jq, steps)
+        valid &= ok_p & ok_j
+        P.append(p)
+        Q.append(q)
+        J.append(j)
+    tol = int(config.image_tolerance_ms * 1e6)
+    picks = {}
+    for c in cams:
+        t_cam = np.asarray(streams.cameras[c][0], np.int64)
+        idx, ok = nearest_within(t_cam, steps, tol)
+        valid &= ok
+        picks[c] = idx
+    out.images = {}
+    for c in cams:
+        _, frames, rotation = streams.cameras[c]
+        blobs = [policy_image(frames[i], rotation, config.image_size, config.jpeg_quality) if v else b""
+                 for i, v in zip(picks[c], valid)]
+        out.images[c] = pack(blobs)
+    out.arrays = {
+        "t_ns": steps, "valid": valid,
+        "p": np.stack(P, axis=1), "quat": np.stack(Q, axis=1), "joints": np.stack(J, axis=1),
+    }
+    out.stats.update(steps=int(len(steps)), invalid_steps=int((~valid).sum()), cameras=cams)
+    return out

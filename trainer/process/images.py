@@ -1,0 +1,34 @@
+"""Palm frames for the policy: upright, square, 224 x 224, JPEG."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_UNROTATE = {90: cv2.ROTATE_90_COUNTERCLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_CLOCKWISE}
+
+
+def policy_image(jpeg: bytes, rotation: int, size: int, quality: int) -> bytes:
+    """Undo the mounting rotation, centre-crop to a square, resize, re-encode."""
+    img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
+    if img is None:
+        raise ValueError("a palm frame is not a decodable JPEG")
+    if rotation in _UNROTATE:
+        img = cv2.rotate(img, _UNROTATE[rotation])
+    h, w = img.shape[:2]
+    s = min(h, w)
+    y0, x0 = (h - s) // 2, (w - s) // 2
+    img = cv2.resize(img[y0 : y0 + s, x0 : x0 + s], (size, size), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
+    return buf.tobytes()
+
+
+def pack(blobs: list[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    """Byte strings -> (concatenated uint8 data, offsets (n + 1,)): blob i is data[off[i]:off[i+1]]."""
+    offsets = np.zeros(len(blobs) + 1, dtype=np.int64)
+    offsets[1:] = np.cumsum([len(b) for b in blobs])
+    data = np.frombuffer(b"".join(blobs), dtype=np.uint8) if blobs else np.zeros(0, np.uint8)
+    return data, offsets
+
+
+def unpack(data: np.ndarray, offsets: np.ndarray, i: int) -> bytes:
+    return bytes(data[offsets[i] : offsets[i + 1]])

@@ -1,0 +1,174 @@
+"""`dexwild process`: every raw episode of a store, in parallel with Ray, incrementally.
+
+Per episode the work is cached under `<store>/work/<config fingerprint>/<episode_id>.{json,npz}`,
+keyed by the episode's sha256: a rerun with the same config skips it. One failing episode is
+reported as rejected and never stops the batch. Datasets and the report are rebuilt every run
+from the cache (cheap). Workers write their results to the store themselves, so on a cluster
+the store must be on storage every node sees.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import sys
+import traceback
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from recorder.format.reader import EpisodeReader, EpisodeReadError
+from trainer.process import truth
+from trainer.process.config import ProcessConfig
+from trainer.process.dataset import DatasetSummary, dataset_name, write_dataset
+from trainer.process.episode import KEPT, REJECTED, EpisodeOutcome, process_episode
+from trainer.store import RawEpisode, RawStore
+
+log = logging.getLogger(__name__)
+WORK, DATASETS, REPORT = "work", "datasets", "report"
+
+
+@dataclass
+class ProcessSummary:
+    outcomes: dict[str, dict[str, Any]]  # episode id -> status, reasons, stats, truth
+    datasets: list[DatasetSummary]
+    report: Path | None
+    processed: int  # episodes processed this run (the rest came from the cache)
+    skipped: int
+
+    @property
+    def kept(self) -> list[str]:
+        return [k for k, v in self.outcomes.items() if v["status"] == KEPT]
+
+    @property
+    def rejected(self) -> dict[str, list[str]]:
+        return {k: v["reasons"] for k, v in self.outcomes.items() if v["status"] == REJECTED}
+
+
+def _save(work: Path, sha256: str, out: EpisodeOutcome, truth_errors: dict) -> dict[str, Any]:
+    record = {"episode_id": out.episode_id, "sha256": sha256, "status": out.status, "reasons": out.reasons,
+              "stats": out.stats, "truth": truth_errors}
+    if out.status == KEPT:
+        arrays = dict(out.arrays)
+        for cam, (data, offsets) in out.images.items():
+            arrays[f"img:{cam}:data"], arrays[f"img:{cam}:offsets"] = data, offsets
+        tmp = work / f"{out.episode_id}.npz.tmp"
+        with open(tmp, "wb") as f:
+            np.savez(f, **arrays)
+        tmp.replace(work / f"{out.episode_id}.npz")
+    tmp = work / f"{out.episode_id}.json.tmp"
+    tmp.write_text(json.dumps(record, indent=1, default=float))
+    tmp.replace(work / f"{out.episode_id}.json")  # last: its presence means the episode is done
+    return record
+
+
+def run_one(path: str, episode_id: str, sha256: str, config: ProcessConfig, work: str) -> dict[str, Any]:
+    """Process and cache one episode; the unit of work a Ray worker runs."""
+    work_dir = Path(work)
+    try:
+        out = process_episode(Path(path), config)
+        out.episode_id = episode_id  # the store's name for it, whatever the file says
+        errors: dict = {}
+        if out.tracks:
+            try:
+                with EpisodeReader(path) as reader:
+                    if truth.has_truth(reader):
+                        errors = {"tracking": truth.tracking_errors(reader, out.tracks)}
+            except EpisodeReadError:
+                pass
+    except Exception as e:  # a bug or a surprise in one episode must not stop the others
+        log.error("%s: %s", path, traceback.format_exc())
+        out = EpisodeOutcome(episode_id, REJECTED, [f"processing failed: {type(e).__name__}: {e}"])
+        errors = {}
+    return _save(work_dir, sha256, out, errors)
+
+
+def _load(work: Path, episode_id: str) -> EpisodeOutcome:
+    record = json.loads((work / f"{episode_id}.json").read_text())
+    out = EpisodeOutcome(record["episode_id"], record["status"], record["reasons"], record["stats"])
+    if out.status == KEPT:
+        with np.load(work / f"{episode_id}.npz") as z:
+            for k in z.files:
+                if k.startswith("img:"):
+                    _, cam, part = k.split(":")
+                    data, offsets = out.images.get(cam, (None, None))
+                    out.images[cam] = (z[k], offsets) if part == "data" else (data, z[k])
+                else:
+                    out.arrays[k] = z[k]
+    return out
+
+
+def _cached(work: Path, ep: RawEpisode) -> dict[str, Any] | None:
+    f = work / f"{ep.episode_id}.json"
+    if not f.exists():
+        return None
+    try:
+        record = json.loads(f.read_text())
+    except ValueError:
+        return None
+    return record if record.get("sha256") == ep.manifest.sha256 else None
+
+
+def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, workers: int, ray_address: str | None,
+                  tick: Callable[[], None]) -> list[dict]:
+    import ray
+
+    if not ray.is_initialized():
+        if ray_address:
+            ray.init(address=ray_address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    task = ray.remote(num_cpus=1)(run_one)
+    pending = [task.remote(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)) for e in todo]
+    results = []
+    while pending:
+        done, pending = ray.wait(pending, num_returns=1)
+        results.extend(ray.get(done))
+        tick()
+    return results
+
+
+def process_store(
+    store_root: Path,
+    config: ProcessConfig,
+    workers: int = 0,
+    ray_address: str | None = None,
+    progress: bool = True,
+) -> ProcessSummary:
+    """workers=0: in this process, one after another; workers>=1 (or a Ray address): with Ray."""
+    from tqdm import tqdm
+
+    store = RawStore(store_root)
+    episodes = store.episodes()
+    work = Path(store_root) / WORK / config.episode_fingerprint()
+    work.mkdir(parents=True, exist_ok=True)
+    records = {e.episode_id: r for e in episodes if (r := _cached(work, e)) is not None}
+    todo = [e for e in episodes if e.episode_id not in records]
+    bar = tqdm(total=len(todo), desc="episodes", unit="ep", disable=not progress or not todo, file=sys.stderr)
+    if workers or ray_address:
+        results = _run_parallel(todo, config, work, max(1, workers), ray_address, lambda: bar.update(1))
+    else:
+        results = []
+        for e in todo:
+            results.append(run_one(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)))
+            bar.update(1)
+    bar.close()
+    for r in results:
+        records[r["episode_id"]] = r
+    groups: dict[tuple[str, tuple[str, ...]], list[EpisodeOutcome]] = {}
+    for eid, r in records.items():
+        if r["status"] == KEPT:
+            key = (r["stats"]["embodiment"], tuple(r["stats"]["sides"]))
+            groups.setdefault(key, []).append(_load(work, eid))
+    out_dir = Path(store_root) / DATASETS
+    out_dir.mkdir(parents=True, exist_ok=True)
+    datasets = [
+        write_dataset(out_dir / f"{dataset_name(emb, list(sides))}.zarr", outs, config, {"config_fingerprint": work.name})
+        for (emb, sides), outs in sorted(groups.items())
+    ]
+    from trainer.process.report import write_report
+
+    ordered = {e.episode_id: records[e.episode_id] for e in episodes}
+    report = write_report(Path(store_root) / REPORT, ordered, datasets, config)
+    return ProcessSummary(ordered, datasets, report, len(results), len(episodes) - len(results))
