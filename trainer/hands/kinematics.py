@@ -158,6 +158,7 @@ class HandModel:
         self.frames = dict(frames)
         self.fingers = tuple(f for f in FINGER_ORDER if f"{f}_tip" in self.frames)
         self._chain_masks()
+        self._compiled: dict[tuple[str, ...], FingerChains] = {}
 
     # ----------------------------------------------------------------- construction
     @classmethod
@@ -240,26 +241,180 @@ class HandModel:
         pos = self.fk(q)
         return np.stack([pos[f] for f in frames], axis=1)
 
-    def points_and_jacobian(self, frames: Sequence[str], q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Positions (N, P, 3) and their Jacobian (N, P, 3, J) w.r.t. the actuated joints.
+    def chains(self, fingers: Sequence[str] | None = None) -> FingerChains:
+        """Per-finger serial chains for fast batched FK + Jacobians (see FingerChains)."""
+        key = tuple(fingers or self.fingers)
+        if key not in self._compiled:
+            self._compiled[key] = FingerChains(self, key)
+        return self._compiled[key]
 
-        Analytic: a revolute joint with world axis a at world point o moves a frame p at a x (p - o);
-        mimic couplings enter through the chain rule (d u / d q = expand matrix)."""
-        u = self.expand(np.atleast_2d(q))
-        n = u.shape[0]
-        poses = self.link_transforms(u)
-        pts = np.stack([poses[self.frames[f]][:, :3, 3] for f in frames], axis=1)
-        jac_full = np.zeros((n, len(frames), 3, len(self.movable)))
-        for j, k in zip(self.joints, self._full_index):
-            if k < 0:
-                continue
-            rows = [i for i, f in enumerate(frames) if self._depends[f][k]]
-            if not rows:
-                continue
-            frame = poses[j.parent] @ j.origin  # joint frame (the axis is fixed in it)
-            a = frame[:, :3, :3] @ j.axis  # (N, 3)
-            if j.type == "prismatic":
-                jac_full[:, rows, :, k] = a[:, None, :]
+
+def _sum_prod(r: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """(3, 3, F, N) rotations times (3, F, 1|N) vectors -> (3, F, N)."""
+    return r[:, 0] * v[0] + r[:, 1] * v[1] + r[:, 2] * v[2]
+
+
+class FingerChains:
+    """Each finger as a serial chain from the root to its tip, all fingers evaluated together.
+
+    Arrays are laid out with the finger and frame axes last, (..., F, N), so that one numpy call
+    covers every finger of every frame; chains are padded to a common length with identity joints.
+    Joints shared by several fingers (e.g. the V2 palm fold) sit in every chain that they move.
+    Each finger has up to two points, its mid frame (if any) and its tip.
+
+    Columns: the actuated joints that move finger f, in chain order, are its local columns
+    ``cols[:, f]`` (global actuated index, -1 = padding); Jacobians are given per local column.
+    """
+
+    def __init__(self, model: HandModel, fingers: Sequence[str]) -> None:
+        self.model, self.fingers = model, tuple(fingers)
+        parent_joint = {j.child: j for j in model.joints}
+        movable_index = {j.name: i for i, j in enumerate(model.movable)}
+
+        def path(link: str) -> list[UrdfJoint]:
+            out = []
+            while link in parent_joint:
+                out.append(parent_joint[link])
+                link = parent_joint[link].parent
+            return out[::-1]
+
+        chains, points = [], []
+        for f in self.fingers:
+            joints, acc = [], np.eye(4)
+            for j in path(model.frames[f"{f}_tip"]):
+                if j.movable:
+                    if j.type not in ("revolute", "continuous"):
+                        raise ValueError(f"{j.name}: only revolute finger joints are supported")
+                    joints.append((acc @ j.origin, j))
+                    acc = np.eye(4)
+                else:
+                    acc = acc @ j.origin
+            tip = (len(joints) - 1, acc[:3, 3])
+            mid = None
+            if f"{f}_mid" in model.frames:
+                mpath, acc, level = path(model.frames[f"{f}_mid"]), np.eye(4), -1
+                names = [j.name for _, j in joints]
+                for j in mpath:
+                    if j.movable:
+                        if j.name not in names:
+                            raise ValueError(f"{f}_mid is not on the chain of {f}_tip")
+                        level, acc = names.index(j.name), np.eye(4)
+                    else:
+                        acc = acc @ j.origin
+                mid = (level, acc[:3, 3])
+            chains.append(joints)
+            points.append((mid, tip))
+        F, L = len(chains), max(len(c) for c in chains)
+        self.num_levels = L
+        self.r0 = np.zeros((L, 3, 3, F, 1))
+        self.t0 = np.zeros((L, 3, F, 1))
+        self.axis = np.zeros((L, 3, F, 1))
+        self.urdf = np.zeros((L, F), dtype=int)  # movable URDF index (padding: 0 with mult 0)
+        self.active = np.zeros((L, F), dtype=bool)
+        self.r0[:] = np.eye(3)[None, :, :, None, None]
+        for f, joints in enumerate(chains):
+            for l, (origin, j) in enumerate(joints):
+                self.r0[l, :, :, f, 0] = origin[:3, :3]
+                self.t0[l, :, f, 0] = origin[:3, 3]
+                self.axis[l, :, f, 0] = j.axis
+                self.urdf[l, f] = movable_index[j.name]
+                self.active[l, f] = True
+        self.identity_r0 = [bool(np.allclose(self.r0[l], np.eye(3)[:, :, None, None], rtol=0, atol=0))
+                            for l in range(L)]
+        a = self.axis
+        k = np.zeros((L, 3, 3, F, 1))
+        k[:, 0, 1], k[:, 0, 2], k[:, 1, 2] = -a[:, 2], a[:, 1], -a[:, 0]
+        k[:, 1, 0], k[:, 2, 0], k[:, 2, 1] = a[:, 2], -a[:, 1], a[:, 0]
+        self.k = k
+        self.k2 = np.einsum("lijfn,ljkfn->likfn", k, k)
+        # URDF joint value = mult * q[driver] + offset (mimic resolved by the model's expand matrix).
+        expand = model._expand[self.urdf]  # (L, F, J)
+        self.driver = np.where(self.active, expand.argmax(-1), 0)
+        self.mult = np.where(self.active, expand.max(-1) + expand.min(-1), 0.0)
+        self.offset = np.where(self.active, model._offset[self.urdf], 0.0)
+        self.plain = bool(np.all((self.mult == 1.0) | ~self.active) and np.all(self.offset == 0.0))
+        # Points: level of the link each point hangs from (-1 = root) and its offset there.
+        self.has_mid = np.array([m is not None for m, _ in points])
+        self.point_level = np.array([[(m or t)[0] for m, t in points], [t[0] for _, t in points]])
+        self.point_offset = np.zeros((2, 3, F, 1))
+        for f, (m, t) in enumerate(points):
+            self.point_offset[0, :, f, 0] = (m or t)[1]
+            self.point_offset[1, :, f, 0] = t[1]
+        # Local columns per finger: distinct actuated drivers along the chain, in chain order.
+        cols = [list(dict.fromkeys(int(self.driver[l, f]) for l in range(L) if self.active[l, f]))
+                for f in range(F)]
+        self.num_cols = max(len(c) for c in cols)
+        self.cols = -np.ones((self.num_cols, F), dtype=int)
+        self.col_of_level = -np.ones((L, F), dtype=int)
+        for f, c in enumerate(cols):
+            self.cols[: len(c), f] = c
+            for l in range(L):
+                if self.active[l, f]:
+                    self.col_of_level[l, f] = c.index(int(self.driver[l, f]))
+        # (level, column) pairs that occur, with the per-finger factor d u_level / d q_column.
+        self.level_cols = []
+        for l in range(L):
+            for c in range(self.num_cols):
+                w = np.where(self.col_of_level[l] == c, self.mult[l], 0.0)
+                if np.any(w != 0.0):
+                    self.level_cols.append((l, c, w[:, None]))
+
+    def evaluate(self, q: np.ndarray, jacobian: bool = True,
+                 exact: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+        """q (J, N) actuated joints -> points (2, 3, F, N) [mid, tip] and, if asked, the Jacobian
+        (2, 3, C, F, N) with respect to each finger's local columns.
+
+        Sines and cosines are taken in float32 unless `exact` (16x faster here; ~1e-7 rad, i.e.
+        ~1e-8 m at a fingertip, far below what retargeting resolves)."""
+        n = q.shape[1]
+        F, L = len(self.fingers), self.num_levels
+        u = q[self.driver]  # (L, F, N)
+        if not self.plain:
+            u = u * self.mult[..., None] + self.offset[..., None]
+        if not exact:
+            u = u.astype(np.float32)
+        s, c1 = np.sin(u).astype(float), (1.0 - np.cos(u)).astype(float)
+        eye = np.eye(3)[:, :, None, None]
+        rot = None  # identity at the root
+        pos = np.zeros((3, F, 1))
+        axes, origins, frames = [], [], []
+        for l in range(L):
+            if rot is None:
+                o = pos + self.t0[l]
+                rj = self.r0[l] if not self.identity_r0[l] else None
             else:
-                jac_full[:, rows, :, k] = np.cross(a[:, None, :], pts[:, rows] - frame[:, None, :3, 3])
-        return pts, jac_full @ self._expand
+                o = pos + _sum_prod(rot, self.t0[l])
+                rj = rot if self.identity_r0[l] else np.einsum("ikfn,kjfx->ijfn", rot, self.r0[l])
+            axes.append(self.axis[l] if rj is None else _sum_prod(rj, self.axis[l]))
+            origins.append(o)
+            turn = s[l] * self.k[l]
+            turn += c1[l] * self.k2[l]
+            turn += eye
+            rot = turn if rj is None else np.einsum("ikfn,kjfn->ijfn", np.broadcast_to(rj, turn.shape), turn)
+            pos = o
+            frames.append((rot, pos))
+        pts = np.empty((2, 3, F, n))
+        for p in range(2):
+            levels = self.point_level[p]
+            for l in np.unique(levels):
+                r, x = frames[l] if l >= 0 else (np.broadcast_to(np.eye(3)[:, :, None, None], (3, 3, F, n)), pos * 0.0)
+                val = x + _sum_prod(r, self.point_offset[p])
+                if np.all(levels == l):
+                    pts[p] = val
+                else:
+                    sel = levels == l
+                    pts[p][:, sel] = val[:, sel]
+        if not jacobian:
+            return pts, None
+        jac = np.zeros((2, 3, self.num_cols, F, n))
+        for l, c, w in self.level_cols:
+            a, o = axes[l], origins[l]
+            for p in range(2):
+                reach = (self.point_level[p] >= l)[:, None] * w  # (F, 1)
+                if not reach.any():
+                    continue
+                d = pts[p] - o
+                jac[p, 0, c] += reach * (a[1] * d[2] - a[2] * d[1])
+                jac[p, 1, c] += reach * (a[2] * d[0] - a[0] * d[2])
+                jac[p, 2, c] += reach * (a[0] * d[1] - a[1] * d[0])
+        return pts, jac
