@@ -157,7 +157,6 @@ class HandModel:
                       if f"{f}_{k}" in links}
         self.frames = dict(frames)
         self.fingers = tuple(f for f in FINGER_ORDER if f"{f}_tip" in self.frames)
-        self._chain_masks()
         self._compiled: dict[tuple[str, ...], FingerChains] = {}
 
     # ----------------------------------------------------------------- construction
@@ -176,19 +175,6 @@ class HandModel:
         if not path.exists():
             raise ValueError(f"no hand description {path.name}")
         return cls.from_urdf(path, actuated=joint_names(name), name=name, side=side)
-
-    def _chain_masks(self) -> None:
-        """Which movable joints each frame depends on (for sparse Jacobians)."""
-        parent_joint = {j.child: j for j in self.joints}
-        self._depends: dict[str, np.ndarray] = {}
-        for frame, link in self.frames.items():
-            mask = np.zeros(len(self.movable), dtype=bool)
-            while link in parent_joint:
-                j = parent_joint[link]
-                if j.movable:
-                    mask[self.full_names.index(j.name)] = True
-                link = j.parent
-            self._depends[frame] = mask
 
     # ----------------------------------------------------------------- joints
     @property
@@ -236,10 +222,16 @@ class HandModel:
         """Actuated joints (N, J) -> tip/mid frame positions (N, 3) in the root frame."""
         return self.fk_full(self.expand(q))
 
-    def points(self, frames: Sequence[str], q: np.ndarray) -> np.ndarray:
-        """(N, P, 3) positions of the named frames."""
+    def tips(self, q: np.ndarray) -> np.ndarray:
+        """(N, F, 3) fingertip positions, fingers in `self.fingers` order."""
         pos = self.fk(q)
-        return np.stack([pos[f] for f in frames], axis=1)
+        return np.stack([pos[f"{f}_tip"] for f in self.fingers], axis=1)
+
+    def mids(self, q: np.ndarray) -> np.ndarray:
+        """(N, F, 3) mid-joint frame positions (NaN for a finger without one)."""
+        pos = self.fk(q)
+        n = next(iter(pos.values())).shape[0]
+        return np.stack([pos.get(f"{f}_mid", np.full((n, 3), np.nan)) for f in self.fingers], axis=1)
 
     def chains(self, fingers: Sequence[str] | None = None) -> FingerChains:
         """Per-finger serial chains for fast batched FK + Jacobians (see FingerChains)."""
@@ -262,8 +254,9 @@ class FingerChains:
     Joints shared by several fingers (e.g. the V2 palm fold) sit in every chain that they move.
     Each finger has up to two points, its mid frame (if any) and its tip.
 
-    Columns: the actuated joints that move finger f, in chain order, are its local columns
-    ``cols[:, f]`` (global actuated index, -1 = padding); Jacobians are given per local column.
+    Columns: the actuated joints that move finger f are its local columns ``cols[:, f]`` (global
+    actuated index, -1 = padding): first those that move only this finger (``num_own`` rows), then
+    those shared with other fingers; Jacobians are given per local column.
     """
 
     def __init__(self, model: HandModel, fingers: Sequence[str]) -> None:
@@ -329,7 +322,7 @@ class FingerChains:
         self.k2 = np.einsum("lijfn,ljkfn->likfn", k, k)
         # URDF joint value = mult * q[driver] + offset (mimic resolved by the model's expand matrix).
         expand = model._expand[self.urdf]  # (L, F, J)
-        self.driver = np.where(self.active, expand.argmax(-1), 0)
+        self.driver = np.where(self.active, np.abs(expand).argmax(-1), 0)
         self.mult = np.where(self.active, expand.max(-1) + expand.min(-1), 0.0)
         self.offset = np.where(self.active, model._offset[self.urdf], 0.0)
         self.plain = bool(np.all((self.mult == 1.0) | ~self.active) and np.all(self.offset == 0.0))
@@ -340,81 +333,112 @@ class FingerChains:
         for f, (m, t) in enumerate(points):
             self.point_offset[0, :, f, 0] = (m or t)[1]
             self.point_offset[1, :, f, 0] = t[1]
-        # Local columns per finger: distinct actuated drivers along the chain, in chain order.
+        # Local columns per finger: the distinct actuated drivers along its chain, those that move
+        # only this finger first ("own", rows 0..num_own-1), then those shared with other fingers
+        # (rows num_own..), each group in chain order and padded with -1.
         cols = [list(dict.fromkeys(int(self.driver[l, f]) for l in range(L) if self.active[l, f]))
                 for f in range(F)]
-        self.num_cols = max(len(c) for c in cols)
+        users = np.bincount([c for cs in cols for c in cs], minlength=model.num_joints)
+        own = [[c for c in cs if users[c] == 1] for cs in cols]
+        shared = [[c for c in cs if users[c] > 1] for cs in cols]
+        self.num_own = max(len(c) for c in own)
+        self.num_cols = self.num_own + max(len(c) for c in shared)
         self.cols = -np.ones((self.num_cols, F), dtype=int)
         self.col_of_level = -np.ones((L, F), dtype=int)
-        for f, c in enumerate(cols):
-            self.cols[: len(c), f] = c
+        for f in range(F):
+            self.cols[: len(own[f]), f] = own[f]
+            self.cols[self.num_own: self.num_own + len(shared[f]), f] = shared[f]
+            where = {c: i for i, c in enumerate(self.cols[:, f]) if c >= 0}
             for l in range(L):
                 if self.active[l, f]:
-                    self.col_of_level[l, f] = c.index(int(self.driver[l, f]))
+                    self.col_of_level[l, f] = where[int(self.driver[l, f])]
+        self.shared_joints = np.flatnonzero(users > 1)
         # (level, column) pairs that occur, with the per-finger factor d u_level / d q_column.
-        self.level_cols = []
+        # Jacobian terms: (point, level, column, per-finger factor d u_level / d q_column, or None
+        # where it is 1 for every finger, and whether the term is the first into its slot).
+        self.jac_terms: list[tuple[int, int, int, np.ndarray | None, bool]] = []
+        seen: set[tuple[int, int]] = set()
         for l in range(L):
             for c in range(self.num_cols):
                 w = np.where(self.col_of_level[l] == c, self.mult[l], 0.0)
-                if np.any(w != 0.0):
-                    self.level_cols.append((l, c, w[:, None]))
+                for p in range(2):
+                    w_p = w * (self.point_level[p] >= l)
+                    if np.any(w_p != 0.0):
+                        self.jac_terms.append((p, l, c, None if np.all(w_p == 1.0) else w_p[:, None],
+                                               (p, c) not in seen))
+                        seen.add((p, c))
+        self.point_levels = [sorted(set(self.point_level[p].tolist())) for p in range(2)]
+        self._consts: dict[type, dict[str, np.ndarray]] = {}
+
+    def _constants(self, dtype: type) -> dict[str, np.ndarray]:
+        if dtype not in self._consts:
+            names = ("t0", "axis", "k", "k2", "r0", "point_offset")
+            c = {k: getattr(self, k).astype(dtype) for k in names}
+            c["eye"] = np.eye(3, dtype=dtype)[:, :, None, None]
+            c["terms"] = [(p, l, col, None if w is None else w.astype(dtype), first)
+                          for p, l, col, w, first in self.jac_terms]
+            self._consts[dtype] = c
+        return self._consts[dtype]
 
     def evaluate(self, q: np.ndarray, jacobian: bool = True,
                  exact: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
         """q (J, N) actuated joints -> points (2, 3, F, N) [mid, tip] and, if asked, the Jacobian
         (2, 3, C, F, N) with respect to each finger's local columns.
 
-        Sines and cosines are taken in float32 unless `exact` (16x faster here; ~1e-7 rad, i.e.
-        ~1e-8 m at a fingertip, far below what retargeting resolves)."""
+        Unless `exact`, the chain is evaluated in float32 (about 3x faster here; ~1e-8 m at a
+        fingertip, far below what retargeting resolves); results are float64 either way."""
+        dtype = np.float64 if exact else np.float32
+        k = self._constants(dtype)
         n = q.shape[1]
         F, L = len(self.fingers), self.num_levels
         u = q[self.driver]  # (L, F, N)
         if not self.plain:
             u = u * self.mult[..., None] + self.offset[..., None]
-        if not exact:
-            u = u.astype(np.float32)
-        s, c1 = np.sin(u).astype(float), (1.0 - np.cos(u)).astype(float)
-        eye = np.eye(3)[:, :, None, None]
+        u = u.astype(dtype, copy=False)
+        s, c1 = np.sin(u), 1.0 - np.cos(u)
         rot = None  # identity at the root
-        pos = np.zeros((3, F, 1))
+        pos = np.zeros((3, F, 1), dtype)
         axes, origins, frames = [], [], []
         for l in range(L):
             if rot is None:
-                o = pos + self.t0[l]
-                rj = self.r0[l] if not self.identity_r0[l] else None
+                o = pos + k["t0"][l]
+                rj = None if self.identity_r0[l] else k["r0"][l]
             else:
-                o = pos + _sum_prod(rot, self.t0[l])
-                rj = rot if self.identity_r0[l] else np.einsum("ikfn,kjfx->ijfn", rot, self.r0[l])
-            axes.append(self.axis[l] if rj is None else _sum_prod(rj, self.axis[l]))
+                o = pos + _sum_prod(rot, k["t0"][l])
+                rj = rot if self.identity_r0[l] else np.einsum("ikfn,kjfx->ijfn", rot, k["r0"][l])
+            axes.append(k["axis"][l] if rj is None else _sum_prod(rj, k["axis"][l]))
             origins.append(o)
-            turn = s[l] * self.k[l]
-            turn += c1[l] * self.k2[l]
-            turn += eye
+            turn = s[l] * k["k"][l]
+            turn += c1[l] * k["k2"][l]
+            turn += k["eye"]
             rot = turn if rj is None else np.einsum("ikfn,kjfn->ijfn", np.broadcast_to(rj, turn.shape), turn)
             pos = o
             frames.append((rot, pos))
-        pts = np.empty((2, 3, F, n))
+        pts = np.empty((2, 3, F, n), dtype)
         for p in range(2):
-            levels = self.point_level[p]
-            for l in np.unique(levels):
-                r, x = frames[l] if l >= 0 else (np.broadcast_to(np.eye(3)[:, :, None, None], (3, 3, F, n)), pos * 0.0)
-                val = x + _sum_prod(r, self.point_offset[p])
-                if np.all(levels == l):
+            for l in self.point_levels[p]:
+                r, x = frames[l] if l >= 0 else (np.broadcast_to(k["eye"], (3, 3, F, n)), np.zeros((3, F, 1), dtype))
+                val = x + _sum_prod(r, k["point_offset"][p])
+                if len(self.point_levels[p]) == 1:
                     pts[p] = val
                 else:
-                    sel = levels == l
+                    sel = self.point_level[p] == l
                     pts[p][:, sel] = val[:, sel]
         if not jacobian:
-            return pts, None
-        jac = np.zeros((2, 3, self.num_cols, F, n))
-        for l, c, w in self.level_cols:
-            a, o = axes[l], origins[l]
-            for p in range(2):
-                reach = (self.point_level[p] >= l)[:, None] * w  # (F, 1)
-                if not reach.any():
-                    continue
-                d = pts[p] - o
-                jac[p, 0, c] += reach * (a[1] * d[2] - a[2] * d[1])
-                jac[p, 1, c] += reach * (a[2] * d[0] - a[0] * d[2])
-                jac[p, 2, c] += reach * (a[0] * d[1] - a[1] * d[0])
-        return pts, jac
+            return pts.astype(np.float64, copy=False), None
+        jac = np.empty((2, 3, self.num_cols, F, n), dtype)
+        written = np.zeros((2, self.num_cols), bool)
+        for p, l, c, w, first in k["terms"]:  # a x (p - o), component by component
+            a, d = axes[l], pts[p] - origins[l]
+            for x, (i, j) in enumerate(((1, 2), (2, 0), (0, 1))):
+                v = a[i] * d[j] - a[j] * d[i]
+                if w is not None:
+                    v *= w
+                if first:
+                    jac[p, x, c] = v
+                else:
+                    jac[p, x, c] += v
+            written[p, c] = True
+        for p, c in zip(*np.nonzero(~written)):
+            jac[p, :, c] = 0.0
+        return pts.astype(np.float64, copy=False), jac.astype(np.float64, copy=False)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 import zarr
+from scipy.ndimage import gaussian_filter1d
 
 from recorder.format.hardware import joint_names
 from trainer.process.config import ProcessConfig
@@ -81,7 +82,10 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
     cols: dict[str, list[np.ndarray]] = {k: [] for k in ("action", "state", "ee_pose", "hand_joints", "valid", "t_ns")}
     for o, (P, Q) in zip(outcomes, cleaned):
         R = matrices(Q)
-        J = o.arrays["joints"]
+        # Joint targets are smoothed like the wrist: retargeting can switch between near-equal
+        # solutions of a straight finger from one frame to the next.
+        J = gaussian_filter1d(o.arrays["joints"], config.smooth_sigma_steps, axis=0, mode="nearest") \
+            if config.smooth_sigma_steps > 0 else o.arrays["joints"]
         cols["action"].append(build_action(P, R, J))
         cols["state"].append(build_state(P, R, history))
         cols["ee_pose"].append(np.concatenate([P, rot6d(R)], axis=-1).reshape(len(P), -1))

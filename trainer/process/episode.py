@@ -17,11 +17,10 @@ from devices import topics as T
 from devices.samples import JointPositions, JpegImage, Pose, Skeleton
 from recorder.format.hardware import joint_names
 from recorder.format.reader import EpisodeReader, EpisodeReadError
-from trainer.hands.kinematics import HandModel
 from trainer.process.align import interp_linear, interp_poses, nearest_within, policy_times
 from trainer.process.config import ProcessConfig
 from trainer.process.images import pack, policy_image
-from trainer.process.retarget import Retargeter
+from trainer.process.retarget import retarget_episode
 from trainer.process.tracking import track_reader
 from trainer.process.trajectory import fill_gaps
 
@@ -139,12 +138,15 @@ def _process(reader: EpisodeReader, config: ProcessConfig, out: EpisodeOutcome) 
             if gap > f.max_glove_gap_s:
                 out.reasons.append(f"glove dropouts: {gap:.2f} s without glove data ({side})")
                 continue
-            retargeter = Retargeter(HandModel.load(config.hand, side), config.retarget)
-            res = retargeter.retarget(np.stack(streams.glove[side][1]))
-            err = np.asarray(res.tip_error_m) * 1000
-            out.stats["retarget_tip_error_mm"][side] = {"median": round(float(np.median(err)), 3),
-                                                       "p95": round(float(np.percentile(err, 95)), 3)}
-            joints[side] = (t, np.asarray(res.q))
+            res, summary = retarget_episode(np.stack(streams.glove[side][1]), config.hand, side, config.retarget)
+            if summary["median_mm"] is None:
+                out.reasons.append(f"no usable glove frame ({side})")
+                continue
+            out.stats["retarget_tip_error_mm"][side] = {
+                "median": round(summary["median_mm"], 3), "p95": round(summary["p95_mm"], 3),
+                "per_finger": {f: round(v["median_mm"], 3) for f, v in summary["per_finger"].items()},
+            }
+            joints[side] = (t[res.valid], np.asarray(res.q)[res.valid])
     else:
         names = joint_names(config.hand)
         for side in sides:

@@ -56,15 +56,17 @@ class TrackingConfig:
     edge_refine: bool = True  # sub-pixel corners from line fits to the marker's outer edges
     edge_window_cells: float = 0.75  # half-length of the profile across an edge, in marker cells
     edge_samples: int = 16  # profiles per edge
+    edge_passes: int = 2  # the second along the first's lines, with a narrower window
     min_cell_px: float = 1.5  # markers thinner than this (cells across an edge) are not refined
     # Search.
-    search_margin: float = 0.5  # region around the predicted cube, as a share of its projected size
+    search_margin: float = 0.35  # region around the predicted cube, as a share of its projected size
     min_search_margin_px: int = 24
     acquire_scale: float = 0.5  # whole-frame search for a lost cube at this scale (1.0: full resolution)
     detect_marker_px: float = 48.0  # a region is searched downscaled to about this marker size
     min_marker_px: float = 16.0  # the smallest marker (edge, full-resolution pixels) a lost cube is found by
     full_search_every: int = 0  # also search the whole frame every N frames (0: only while a cube is lost)
-    threshold_windows: tuple[int, int, int] = (3, 23, 10)  # ArUco adaptive threshold (min, max, step)
+    threshold_windows: tuple[int, int, int] = (3, 13, 10)  # ArUco adaptive threshold windows (min, max, step)
+    acquire_threshold_windows: tuple[int, int, int] = (5, 5, 10)  # whole-frame search: one cheap pass
 
 
 @dataclass(frozen=True)
@@ -199,7 +201,8 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, config: TrackingConfig
     u = _ACROSS
     c = c0
     ok = np.ones(n, bool)
-    for window_cells, r_max in ((config.edge_window_cells, 8.0), (0.5 * config.edge_window_cells, 3.0)):
+    passes = ((config.edge_window_cells, 8.0), (0.5 * config.edge_window_cells, 3.0))[: config.edge_passes]
+    for window_cells, r_max in passes:
         a = c.reshape(-1, 2)  # (E, 2): edge e of marker m runs from corner e to corner e + 1
         b = c[:, _NEXT].reshape(-1, 2)
         vec = b - a
@@ -231,28 +234,31 @@ def refine_corners(gray: np.ndarray, corners: np.ndarray, config: TrackingConfig
         tm = 0.5 * (t[:, 1:] + t[:, :-1])  # (E, K-1)
         seen = gmax >= 4.0  # (E, M): an edge is there at all (grey levels per sample step)
         off = np.where(seen, np.einsum("emk,ek->em", wgt, tm) / np.maximum(wgt.sum(axis=-1), 1e-9), 0.0)
-        q = base + off[..., None] * nrm[:, None, :]  # (E, M, 2) edge points
         w = seen.astype(np.float64)
         ok &= (w.mean(axis=1).reshape(n, 4) >= 0.5).all(axis=1)
-        for _ in range(2):  # weighted total-least-squares line, then again without the outliers
-            ws = np.maximum(w.sum(axis=1, keepdims=True), 1e-9)
-            qm = np.einsum("em,emk->ek", w, q) / ws
-            x = q - qm[:, None, :]
-            sxx = np.einsum("em,em->e", w, x[..., 0] ** 2)
-            syy = np.einsum("em,em->e", w, x[..., 1] ** 2)
-            sxy = np.einsum("em,em->e", w, x[..., 0] * x[..., 1])
-            theta = 0.5 * np.arctan2(2.0 * sxy, sxx - syy)
-            dirv = np.stack([np.cos(theta), np.sin(theta)], axis=1)
-            res = np.abs(x[..., 0] * dirv[:, None, 1] - x[..., 1] * dirv[:, None, 0])
+        # Each edge's line in its own frame: offset across = alpha + beta * (position along, as a
+        # fraction of the edge). Weighted least squares, then again without the outliers; the
+        # edge is within a pixel or two of the detector's, so this is the straight-line fit.
+        sf = s[0, :, 0]
+        for _ in range(2):
+            s0, s1, s2 = w.sum(axis=1), w @ sf, w @ (sf * sf)
+            t0, t1 = (w * off).sum(axis=1), (w * off) @ sf
+            den = np.maximum(s0 * s2 - s1 * s1, 1e-12)
+            beta = (s0 * t1 - s1 * t0) / den
+            alpha = (t0 - beta * s1) / np.maximum(s0, 1e-12)
+            res = np.abs(off - alpha[:, None] - beta[:, None] * sf)
             w = w * (res <= np.maximum(0.5, 3.0 * res.mean(axis=1, keepdims=True)))
+        qm = a + alpha[:, None] * nrm  # a point of the line (along = 0) and its direction
+        dirv = d + (beta / np.maximum(length, 1e-9))[:, None] * nrm
+        dirv /= np.linalg.norm(dirv, axis=1, keepdims=True)
         # Corner k = line k-1 x line k.
         p1, d1 = qm.reshape(n, 4, 2), dirv.reshape(n, 4, 2)
         p0, d0 = p1[:, _PREV], d1[:, _PREV]
         det = d1[..., 0] * d0[..., 1] - d0[..., 0] * d1[..., 1]
         ok &= (np.abs(det) >= 0.15).all(axis=1)  # near-parallel neighbours: a thin sliver of a face
         rhs = p1 - p0
-        alpha = (d1[..., 0] * rhs[..., 1] - rhs[..., 0] * d1[..., 1]) / np.where(np.abs(det) < 1e-9, 1e-9, det)
-        c = np.where(ok[:, None, None], p0 + alpha[..., None] * d0, c0)
+        along = (d1[..., 0] * rhs[..., 1] - rhs[..., 0] * d1[..., 1]) / np.where(np.abs(det) < 1e-9, 1e-9, det)
+        c = np.where(ok[:, None, None], p0 + along[..., None] * d0, c0)
     # A corner that moved more than a cell (or 3 px) was not a small correction: distrust the marker.
     moved = np.linalg.norm(c - c0, axis=2).max(axis=1)
     ok &= moved <= np.maximum(3.0, cell.min(axis=1))
@@ -269,6 +275,10 @@ def _rms(obj: np.ndarray, img: np.ndarray, rvec: np.ndarray, tvec: np.ndarray, c
 def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
     cos = (np.trace(Ra.T @ Rb) - 1.0) / 2.0
     return float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+
+
+def _set_windows(p: cv2.aruco.DetectorParameters, windows: tuple[int, int, int]) -> None:
+    p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax, p.adaptiveThreshWinSizeStep = (int(w) for w in windows)
 
 
 @dataclass
@@ -294,6 +304,7 @@ class WristTracker:
         self._roi_params = self._params()
         self._roi_detector = cv2.aruco.ArucoDetector(dictionary, self._roi_params)
         acquire = self._params()
+        _set_windows(acquire, self.config.acquire_threshold_windows)
         w, h = camera.delivered_size
         acquire.minMarkerPerimeterRate = 4.0 * self.config.min_marker_px / max(w, h)  # scale-free: a rate
         self._acquire_detector = cv2.aruco.ArucoDetector(dictionary, acquire)
@@ -303,7 +314,7 @@ class WristTracker:
 
     def _params(self) -> cv2.aruco.DetectorParameters:
         p = cv2.aruco.DetectorParameters()
-        p.adaptiveThreshWinSizeMin, p.adaptiveThreshWinSizeMax, p.adaptiveThreshWinSizeStep = self.config.threshold_windows
+        _set_windows(p, self.config.threshold_windows)
         # The default (0.125) merges the markers of two adjacent cube faces whose corners nearly touch
         # in the image, losing one of them; duplicates are filtered by id instead.
         p.minMarkerDistanceRate = 0.05
@@ -400,15 +411,16 @@ class WristTracker:
         size: dict[int, float] = {}
         target = self.config.detect_marker_px
         for reg in self._regions(gray):
-            x0, y0, x1, y1 = int(reg.x0), int(reg.y0), int(reg.x1), int(reg.y1)
-            crop = gray[y0:y1, x0:x1]
             # Detection needs only a few pixels per marker cell: a near (large) cube is searched
-            # downscaled, and its corners refined at full resolution below.
-            scale = min(1.0, target / max(reg.marker_px, 1.0))
-            if scale < 0.9:
+            # downscaled, and its corners refined at full resolution below. Halving only:
+            # INTER_AREA is fast, and exact about pixel centres, for whole factors.
+            halvings = int(np.clip(np.floor(np.log2(max(reg.marker_px, 1.0) / target)), 0, 3))
+            scale, k = 0.5**halvings, 2**halvings
+            x0, y0 = int(reg.x0), int(reg.y0)
+            x1, y1 = x0 + (int(reg.x1) - x0) // k * k, y0 + (int(reg.y1) - y0) // k * k
+            crop = gray[y0:y1, x0:x1]
+            if halvings:
                 crop = cv2.resize(crop, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            else:
-                scale = 1.0
             # Candidates far smaller than a marker (its data bits: many little squares) are most
             # of the detector's work: bound the perimeter by the marker size expected here.
             params = self._roi_params
@@ -445,13 +457,16 @@ class WristTracker:
         n_markers = len(found)
         if n_markers < cfg.min_markers:
             return None, TOO_FEW_MARKERS
-        ids = [i for i in found if self._reliable.get(i, True)] or list(found)  # unreliable only if alone
+        # Markers whose corners did not refine are left out of the pose when others did; they still
+        # tell a single face's two mirrored solutions apart.
+        ids = [i for i in found if self._reliable.get(i, True)] or list(found)
+        extra = [i for i in found if i not in ids]
         alternative = None
         for attempt in range(2):  # a second pass without the worst marker, if it is an outlier
             obj = cube.object_points(ids).astype(np.float64)
             img = np.concatenate([found[i] for i in ids])
             if len(ids) == 1:
-                sols = self._ippe(obj, img, side)
+                sols = self._ippe(obj, img, side, extra, found)
                 (rvec, tvec, _), alternative = sols[0], (sols[1] if len(sols) > 1 else None)
             else:
                 ok, rvec, tvec = cv2.solvePnP(obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_SQPNP)
@@ -478,13 +493,23 @@ class WristTracker:
             alternative = (R2, tvec2.ravel() + R2 @ self._offset, err2)
         return Observation(R, t + R @ self._offset, n_markers, len(ids), rms, alternative), None
 
-    def _ippe(self, obj: np.ndarray, img: np.ndarray, side: str) -> list[tuple[np.ndarray, np.ndarray, float]]:
-        """A single face's solutions, the likelier first; the second only if it fits almost as well
-        (a face seen nearly head-on fits two mirrored tilts). Among those, the one nearer the last
-        pose seen (if recent) goes first, else the better-fitting one."""
-        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, self.camera.K, self.camera.D, flags=cv2.SOLVEPNP_IPPE)
+    def _ippe(self, obj: np.ndarray, img: np.ndarray, side: str, extra: list[int],
+              found: dict[int, np.ndarray]) -> list[tuple[np.ndarray, np.ndarray, float]]:
+        """A single face's solutions, the likelier first; the second only if it is still plausible
+        (a face seen nearly head-on fits two mirrored tilts about equally well). Other markers of
+        the cube, even with rough corners, decide between them; else the one nearer the last pose
+        seen (if recent) goes first, else the better-fitting one."""
+        cam = self.camera
+        n, rvecs, tvecs, errs = cv2.solvePnPGeneric(obj, img, cam.K, cam.D, flags=cv2.SOLVEPNP_IPPE)
         sols = sorted(((rvecs[k], tvecs[k], float(np.ravel(errs)[k])) for k in range(n)), key=lambda s: s[2])
         sols = [s for s in sols if s[2] <= self.config.ambiguity_ratio * max(sols[0][2], 0.05)]
+        if len(sols) > 1 and extra:
+            obj2 = self.cubes[side].object_points(extra).astype(np.float64)
+            img2 = np.concatenate([found[i] for i in extra])
+            votes = [float(np.sqrt(np.mean(_rms(obj2, img2, r, t, cam) ** 2))) for r, t, _ in sols]
+            order = np.argsort(votes)
+            if votes[order[0]] < 0.5 * votes[order[1]]:
+                return [sols[order[0]]]
         st = self._state[side]
         if len(sols) > 1 and st.R is not None and self._frame - st.frame <= 15:
             sols.sort(key=lambda s: _angle_deg(cv2.Rodrigues(s[0])[0], st.R))
@@ -526,7 +551,8 @@ def _merge(regions: list[_Region]) -> list[_Region]:
             continue
         a, b = regions[i], regions.pop(j)
         regions[i] = _Region(min(a.x0, b.x0), min(a.y0, b.y0), max(a.x1, b.x1), max(a.y1, b.y1),
-                             min(a.marker_px, b.marker_px), max(a.marker_px, b.marker_px, a.marker_px_max, b.marker_px_max))
+                             min(a.marker_px, b.marker_px),
+                             max(a.marker_px, b.marker_px, a.marker_px_max, b.marker_px_max))
         i = 0  # the grown region may now overlap an earlier one
     return regions
 
@@ -570,7 +596,9 @@ def _resolve_ambiguity(t_ns: np.ndarray, obs: list[Observation | None]) -> list[
     return out
 
 
-def reject_jumps(t_ns: np.ndarray, p: np.ndarray, R: np.ndarray, valid: np.ndarray, config: TrackingConfig) -> np.ndarray:
+def reject_jumps(
+    t_ns: np.ndarray, p: np.ndarray, R: np.ndarray, valid: np.ndarray, config: TrackingConfig
+) -> np.ndarray:
     """Frames to reject (bool, N): short runs separated from their neighbours by implausible motion.
 
     Consecutive valid poses are linked when the speed and angular speed between them are within the
@@ -665,6 +693,8 @@ def tracking_frames(reader: EpisodeReader) -> Iterable[tuple[int, bytes]]:
         yield m.publish_time_ns, m.payload.data
 
 
-def track_reader(reader: EpisodeReader, sides: Sequence[str], config: TrackingConfig | None = None) -> dict[str, WristTrack]:
+def track_reader(
+    reader: EpisodeReader, sides: Sequence[str], config: TrackingConfig | None = None
+) -> dict[str, WristTrack]:
     """Track an episode read through recorder.format (camera model from the file itself)."""
     return track_episode(tracking_frames(reader), CameraModel.from_reader(reader), sides, config)
