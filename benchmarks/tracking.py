@@ -1,8 +1,8 @@
 """Wrist tracking: frames/s per core at 1280x720 (with and without JPEG decode) and accuracy against
 the simulation's ground truth, by depth band.
 
-Run: python benchmarks/tracking.py [--rig sim-single sim-bimanual] [--seconds 20] [--seed 0]
-                                   [--episode PATH] [--rendered 300] [--repeat 3]
+Run: python benchmarks/tracking.py [--rig sim-single sim-bimanual] [--seconds 10] [--seed 0]
+                                   [--occlusion 0.3] [--episode PATH] [--rendered 300] [--repeat 3]
 Simulates one episode per rig (or reads --episode), then tracks its /tracking/image frames on one
 core (cv2.setNumThreads(1)). Depth bands are the true wrist depth (the cube's trajectory spans
 0.4-1.3 m; the wrist sits 10 cm behind the cube); --rendered N adds N frames rendered directly at
@@ -43,9 +43,11 @@ CONFIGS = REPO / "configs"
 BANDS = ((0.4, 0.7), (0.7, 1.0), (1.0, 1.3), (1.3, 1.6))
 
 
-def simulate(rig_name: str, seconds: float, seed: int, root: Path) -> Path:
+def simulate(rig_name: str, seconds: float, seed: int, occlusion: float | None, root: Path) -> Path:
     rig = load_rig_config(CONFIGS / f"{rig_name}.yaml", root / rig_name)
     rig.simulation.seed = seed
+    if occlusion is not None:
+        rig.simulation.occlusion_share = occlusion
     simulate_episodes(recorder_settings(rig), build_devices(rig), episodes=1, duration_s=seconds)
     return sorted((root / rig_name).glob("*/*.mcap"))[0]
 
@@ -147,13 +149,15 @@ def main() -> None:
     ap.add_argument("--rig", nargs="+", default=["sim-single", "sim-bimanual"])
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--occlusion", type=float, help="share of time a cube is occluded (rig default: 0.08)")
     ap.add_argument("--episode", type=Path, help="track this episode instead of simulating")
     ap.add_argument("--rendered", type=int, default=300)
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     cv2.setNumThreads(1)
     with tempfile.TemporaryDirectory() as tmp:
-        paths = [args.episode] if args.episode else [simulate(r, args.seconds, args.seed, Path(tmp)) for r in args.rig]
+        paths = [args.episode] if args.episode else [simulate(r, args.seconds, args.seed, args.occlusion, Path(tmp))
+                                                   for r in args.rig]
         for path in paths:
             with EpisodeReader(path) as reader:
                 sides = list(reader.meta.sides)

@@ -36,7 +36,9 @@ class TrackingMonitor:
         self._latest = latest_frame
         self._ids = {s: set(wrist_cube(s).marker_ids) for s in sides}
         self._period = 1.0 / rate_hz
-        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(DICTIONARY), cv2.aruco.DetectorParameters())
+        params = cv2.aruco.DetectorParameters()
+        params.minMarkerDistanceRate = 0.05  # OpenCV's 0.125 drops one of two adjacent cube faces
+        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(DICTIONARY), params)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name="tracking-monitor", daemon=True)
         self._lock = threading.Lock()

@@ -84,6 +84,14 @@ def run_one(path: str, episode_id: str, sha256: str, config: ProcessConfig, work
     return _save(work_dir, sha256, out, errors)
 
 
+def _ray_task(*args: Any) -> dict[str, Any]:
+    """run_one in a Ray worker: one OpenCV thread, since Ray already runs one task per core."""
+    import cv2
+
+    cv2.setNumThreads(1)
+    return run_one(*args)
+
+
 def _load(work: Path, episode_id: str) -> EpisodeOutcome:
     record = json.loads((work / f"{episode_id}.json").read_text())
     out = EpisodeOutcome(record["episode_id"], record["status"], record["reasons"], record["stats"])
@@ -119,7 +127,7 @@ def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, wor
             ray.init(address=ray_address, log_to_driver=False)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
-    task = ray.remote(num_cpus=1)(run_one)
+    task = ray.remote(num_cpus=1)(_ray_task)
     pending = [task.remote(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)) for e in todo]
     results = []
     while pending:
