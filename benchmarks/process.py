@@ -25,12 +25,11 @@ from app.config import load_rig_config  # noqa: E402
 from app.wiring import build_devices, recorder_settings  # noqa: E402
 from recorder.format.reader import EpisodeReader  # noqa: E402
 from recorder.simulate import simulate_episodes  # noqa: E402
-from trainer.hands.kinematics import HandModel  # noqa: E402
 from trainer.process import episode as ep_mod  # noqa: E402
 from trainer.process.config import ProcessConfig  # noqa: E402
 from trainer.process.dataset import write_dataset  # noqa: E402
 from trainer.process.episode import process_episode  # noqa: E402
-from trainer.process.retarget import Retargeter  # noqa: E402
+from trainer.process.retarget import retargeter as retargeter_for  # noqa: E402
 from trainer.process.runner import process_store  # noqa: E402
 from trainer.process.tracking import track_reader  # noqa: E402
 from trainer.store import RawStore  # noqa: E402
@@ -58,7 +57,8 @@ def main() -> None:
             track_reader(r, ["right"], config.tracking)
             t_track = time.perf_counter() - t0
             skel = np.stack([m.payload.positions for m in r.messages(["/right/glove/skeleton"])])
-        retargeter = Retargeter(HandModel.load(config.hand, "right"), config.retarget)
+        retargeter = retargeter_for(config.hand, "right", config.retarget)
+        retargeter.retarget(skel[:10])  # its pose table is built once per process, not per episode
         t0 = time.perf_counter()
         retargeter.retarget(skel)
         t_retarget = time.perf_counter() - t0
@@ -93,10 +93,15 @@ def main() -> None:
         print(f"  whole episode: {t_episode:.2f} s for {args.seconds:g} s = {args.seconds / t_episode:.1f}x real time")
         cores = os.cpu_count() or 1
         shutil.rmtree(tmp / "store" / "work", ignore_errors=True)
+        import ray
+
+        t0 = time.perf_counter()
+        ray.init(num_cpus=cores, include_dashboard=False, log_to_driver=False)
+        print(f"Ray start-up: {time.perf_counter() - t0:.1f} s (once per `dexwild process`)")
         t0 = time.perf_counter()
         summary = process_store(tmp / "store", config, workers=cores, progress=False)
         wall = time.perf_counter() - t0
-        print(f"all cores ({cores}, Ray, including start-up and the datasets/report):")
+        print(f"all cores ({cores} Ray workers, including the datasets and the report):")
         print(f"  {summary.processed} episodes, {args.episodes * args.seconds:g} s of data in {wall:.1f} s = "
               f"{args.episodes * args.seconds / wall:.1f}x real time")
 
