@@ -151,3 +151,21 @@ def test_import_verifies_checksums_and_is_idempotent(recorded, tmp_path):
     assert "does not match its manifest" in report.failed[victim.name]
     again = store.import_recorder_data(data)
     assert not again.imported and len(again.already_there) == 4
+
+
+def test_bimanual_dataset_has_both_hands_and_the_inter_hand_pose(tmp_path):
+    _simulate(tmp_path / "rec", "sim-bimanual.yaml", 1, 4.0)
+    store = tmp_path / "store"
+    RawStore(store).import_recorder_data(tmp_path / "rec")
+    summary = process_store(store, ProcessConfig(), workers=0, progress=False)
+    assert len(summary.kept) == 1, summary.rejected
+    root = zarr.open_group(str(store / "datasets" / "human-bimanual.zarr"), mode="r")
+    n = int(root["meta"]["episode_ends"][-1])
+    assert root.attrs["sides"] == ["left", "right"] and root.attrs["history"] == 3
+    assert root["data"]["action"].shape == (n, 52) and root["data"]["state"].shape == (n, 27)
+    assert sorted(root.attrs["cameras"]) == ["left_palm_pinky", "left_palm_thumb", "right_palm_pinky", "right_palm_thumb"]
+    ee = root["data"]["ee_pose"][:]
+    state = root["data"]["state"][:]
+    # The last 9 state values are the right wrist in the left wrist's frame: its distance matches.
+    dist = np.linalg.norm(ee[:, 9:12] - ee[:, 0:3], axis=1)
+    np.testing.assert_allclose(np.linalg.norm(state[:, -9:-6], axis=1), dist, rtol=1e-4, atol=1e-5)
