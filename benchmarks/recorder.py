@@ -91,7 +91,7 @@ def main() -> None:
         rec.close()
         rates = {d.name: d.rate_hz for d in status.devices}
         print(f"rig: {Path(args.config).name}, {args.episodes} episodes, {recorded:.1f} s recorded ({wall:.1f} s wall)")
-        print(f"devices: " + ", ".join(f"{n} {r:.0f} Hz" for n, r in rates.items()))
+        print("devices: " + ", ".join(f"{n} {r:.0f} Hz" for n, r in rates.items()))
         print(f"drops: {sum(s.drops for s in summaries)}")
         print(f"recorder (writer thread) CPU: {writer / recorded:.3f} CPU-s per recorded s")
         print(f"simulators (device threads, rendering + JPEG encoding + enqueue): {devices / recorded:.3f} CPU-s per recorded s")

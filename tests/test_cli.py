@@ -9,7 +9,6 @@ import sys
 import time
 from pathlib import Path
 
-import pytest
 
 from recorder.control import send_command
 from recorder.format.manifest import read_manifest

@@ -11,7 +11,6 @@ import time
 
 import cv2
 import numpy as np
-import pytest
 
 from recorder.control import ControlError, send_command
 from tests.conftest import CONFIGS, REPO

@@ -2,11 +2,9 @@
 from __future__ import annotations
 
 import hashlib
-import shutil
 
 import cv2
 import numpy as np
-import pytest
 
 from devices.samples import JpegImage, Pose
 from recorder.format.manifest import read_manifest

@@ -4,7 +4,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from app.config import load_rig_config
 from app.wiring import build_devices, recorder_settings
