@@ -169,3 +169,25 @@ def test_bimanual_dataset_has_both_hands_and_the_inter_hand_pose(tmp_path):
     # The last 9 state values are the right wrist in the left wrist's frame: its distance matches.
     dist = np.linalg.norm(ee[:, 9:12] - ee[:, 0:3], axis=1)
     np.testing.assert_allclose(np.linalg.norm(state[:, -9:-6], axis=1), dist, rtol=1e-4, atol=1e-5)
+
+
+def test_a_recovered_episode_is_processed_like_any_other(tmp_path):
+    from recorder.recovery import recover_all
+    from recorder.store import EpisodeStore
+
+    rec = tmp_path / "rec"
+    _simulate(rec, "sim-single.yaml", 1, 5.0)
+    [episode] = rec.glob("*/*.mcap")
+    data = episode.read_bytes()
+    partial = episode.with_name(episode.name + ".partial")
+    partial.write_bytes(data[: int(len(data) * 0.8)])  # a crash: no summary, the last chunks lost
+    episode.unlink()
+    episode.with_suffix(".json").unlink()
+    [result] = recover_all(EpisodeStore(rec))
+    assert result.recovered is not None
+    store = tmp_path / "store"
+    assert len(RawStore(store).import_recorder_data(rec).imported) == 1
+    summary = process_store(store, ProcessConfig(), workers=0, progress=False)
+    assert len(summary.kept) == 1, summary.rejected
+    [raw] = RawStore(store).episodes()
+    assert raw.manifest.status == "recovered"

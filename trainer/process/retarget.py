@@ -324,7 +324,7 @@ class Retargeter:
         """One damped Gauss-Newton step (J, N), to subtract from q: each finger's own joints form a
         small dense block; joints shared by fingers are eliminated with a Schur complement."""
         cfg = self.config
-        o, _n = self.n_own, q.shape[1]
+        o = self.n_own
         wj = self.weights[:, :, None] * jac  # (2, 3, C, F, N)
         h = np.einsum("pxcfn,pxdfn->cdfn", wj, jac)  # (C, C, F, N)
         g = np.einsum("pxcfn,pxfn->cfn", wj, pts - tgt)  # (C, F, N)
