@@ -144,7 +144,9 @@ def test_the_gui_stays_responsive_while_a_device_hangs(qtbot, gui):
     palm.sample = lambda t: (release.wait(30), original(t))[1]  # the simulated camera hangs
     try:
         tile = gui.tiles.tiles["right_palm_pinky"]
-        qtbot.waitUntil(lambda: tile.state == "stale", timeout=2000)
+        t0 = time.monotonic()
+        qtbot.waitUntil(lambda: tile.state == "stale", timeout=1000)  # stops delivering: red within 1 s
+        assert time.monotonic() - t0 < 1.0 and "c62828" in tile.styleSheet() and tile.state_label.text() == "NO DATA"
         ticks = []
         gui.timer.timeout.connect(lambda: ticks.append(time.monotonic()))
         qtbot.wait(1000)

@@ -321,7 +321,7 @@ class MainWindow(QMainWindow):
         if st.message.startswith("disk low") or st.free_gb < need:
             items.append((style.LOST, f"The disk is almost full ({st.free_gb:.1f} GB free). Recording cannot go on: "
                                       "upload or copy the episodes off this computer, then start again."))
-        for state, colour, what in (("disconnected", style.LOST, "disconnected"), ("stale", style.STALE, "not sending data")):
+        for state, colour, what in (("disconnected", style.LOST, "disconnected"), ("stale", style.LOST, "not sending data")):
             names = [style.human_name(d.name) for d in st.devices if d.state == state]
             if names:  # one banner for all of them: several unplugged devices must not fill the screen
                 verb = "is" if len(names) == 1 else "are"
@@ -329,7 +329,7 @@ class MainWindow(QMainWindow):
                                       "cable is plugged in; it reconnects by itself."))
         problem = self.command_error or (st.message if not st.message.startswith("disk low") else "")
         if problem:
-            items.append((style.STALE, f"{problem[0].upper()}{problem[1:]}."))
+            items.append((style.WARN, f"{problem[0].upper()}{problem[1:]}."))
         if st.recovered:
             items.append((style.IDLE, f"{len(st.recovered)} episode(s) were recovered after the recorder stopped unexpectedly."))
         return items

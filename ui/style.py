@@ -1,8 +1,10 @@
 """Colours, sizes and words the collector sees: one place, so the collector sheet can match."""
 from __future__ import annotations
 
-OK, STALE, LOST, IDLE, REC = "#2e7d32", "#f9a825", "#c62828", "#546e7a", "#d50000"
-STATE_COLOURS = {"ok": OK, "stale": STALE, "disconnected": LOST}
+OK, WARN, LOST, IDLE, REC = "#2e7d32", "#ef6c00", "#c62828", "#546e7a", "#d50000"
+# A sensor that stops delivering is as bad for the episode as one unplugged: both are red, the word
+# says which. Amber (WARN) is for banners about commands and other non-sensor problems.
+STATE_COLOURS = {"ok": OK, "stale": LOST, "disconnected": LOST}
 STATE_WORDS = {"ok": "OK", "stale": "NO DATA", "disconnected": "DISCONNECTED"}
 TOUCH_PX = 64  # minimum height of anything a finger has to hit
 BIG_FONT_PT = 18
