@@ -61,6 +61,17 @@ class RecorderSettings:
     compression: str = "none"
     device_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> kind, side, fps, ...
 
+    def open_episode(self, store: EpisodeStore, session: str, seq: int, clock: Clock, start_ns: int) -> EpisodeFileWriter:
+        """Create `<session>/<id>.mcap.partial` with its episode record (live recording and simulation)."""
+        episode_id = f"{session}-{seq:03d}"
+        meta = EpisodeMeta(
+            episode_id=episode_id, embodiment=self.embodiment, sides=tuple(self.sides), task=self.task,
+            collector=self.collector, location=self.location, rig_id=self.rig_id, session=session,
+            software=SOFTWARE, clock_offset_ns=clock.offset_ns, start_unix_ns=start_ns, devices=self.device_info,
+        )
+        partial = store.session_dir(session) / (episode_id + PARTIAL_SUFFIX)
+        return EpisodeFileWriter(partial, meta, self.compression, self.chunk_seconds, self.fsync_seconds)
+
 
 @dataclass(frozen=True)
 class EpisodeSummary:
@@ -296,8 +307,6 @@ class Recorder:
                         f"disk low: {self._free_gb:.2f} GB free (minimum {self.settings.min_free_gb_while_recording} GB "
                         "while recording); the episode was finished and recording stopped"
                     )
-                    ep.stop_ns = self.clock.now_unix_ns()
-                    self._window = (ep.start_ns, ep.stop_ns)
                     self._do_stop("disk low")
 
     def _serve_requests(self) -> None:
@@ -338,23 +347,15 @@ class Recorder:
         if self._free_gb < need:
             raise CommandRefused(f"disk low: {self._free_gb:.2f} GB free, {need} GB needed to start an episode")
         self._seq += 1
-        s = self.settings
-        episode_id = f"{self._session}-{self._seq:03d}"
-        partial = self.store.session_dir(self._session) / (episode_id + PARTIAL_SUFFIX)
         start_ns = self.clock.now_unix_ns()
-        meta = EpisodeMeta(
-            episode_id=episode_id, embodiment=s.embodiment, sides=tuple(s.sides), task=s.task,
-            collector=s.collector, location=s.location, rig_id=s.rig_id, session=self._session,
-            software=SOFTWARE, clock_offset_ns=self.clock.offset_ns, start_unix_ns=start_ns,
-            devices=s.device_info,
-        )
         try:
-            writer = EpisodeFileWriter(partial, meta, s.compression, s.chunk_seconds, s.fsync_seconds)
+            writer = self.settings.open_episode(self.store, self._session, self._seq, self.clock, start_ns)
             for item in list(self._latched.values()):  # intrinsics etc. travel in every episode
                 writer.write(item.topic, item.payload, start_ns, item.publish_time_ns)
         except OSError as e:
             raise CommandRefused(f"cannot create the episode file: {e.strerror or e}") from None
-        self._episode = _Active(episode_id, partial, writer, meta, start_ns)
+        episode_id = writer.meta.episode_id
+        self._episode = _Active(episode_id, writer.path, writer, writer.meta, start_ns)
         self._window = (start_ns, None)
         self._message = ""
         if self.tracking is not None:

@@ -7,7 +7,6 @@ quarantine/ with the reason; nothing is ever deleted on an error path.
 """
 from __future__ import annotations
 
-import hashlib
 import logging
 import os
 from dataclasses import dataclass
@@ -18,7 +17,7 @@ from mcap.stream_reader import StreamReader
 
 from recorder.episode import meta_dict
 from recorder.format import codec
-from recorder.format.manifest import STATUS_COMPLETE, STATUS_RECOVERED, make_manifest, manifest_path, write_manifest
+from recorder.format.manifest import STATUS_COMPLETE, STATUS_RECOVERED, make_manifest, manifest_path, sha256_file, write_manifest
 from recorder.format.metadata import EPISODE_RECORD, EpisodeMeta, MetadataError
 from recorder.format.reader import EpisodeReader, EpisodeReadError
 from recorder.format.writer import EpisodeFileWriter
@@ -131,12 +130,8 @@ def describe_orphan(store: EpisodeStore, episode_file: Path) -> RecoveryResult:
         t: health.get(t, {"count": n, "mean_rate_hz": round(n / duration_s, 3) if duration_s else 0.0, "max_gap_ms": 0.0, "drops": 0})
         for t, n in counts.items()
     }
-    sha = hashlib.sha256()
-    with open(episode_file, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            sha.update(block)
     manifest = make_manifest(
-        episode_file, meta_dict(meta), topics, sha.hexdigest(), episode_file.stat().st_size, STATUS_COMPLETE,
+        episode_file, meta_dict(meta), topics, sha256_file(episode_file), episode_file.stat().st_size, STATUS_COMPLETE,
         start_ns, last, stop_reason="manifest rewritten after the recorder stopped unexpectedly",
     )
     write_manifest(manifest_path(episode_file), manifest)

@@ -17,10 +17,9 @@ from devices.sim import SimDevice
 from recorder.clock import Clock
 from recorder.episode import finish_episode
 from recorder.format.manifest import STATUS_COMPLETE, Manifest
-from recorder.format.metadata import EpisodeMeta
 from recorder.format.writer import EpisodeFileWriter
-from recorder.recorder import SOFTWARE, RecorderSettings, session_name
-from recorder.store import PARTIAL_SUFFIX, EpisodeStore
+from recorder.recorder import RecorderSettings, session_name
+from recorder.store import EpisodeStore
 
 
 @dataclass(frozen=True, order=True)
@@ -51,16 +50,9 @@ def simulate_episodes(
     out = []
     t = 1.0  # scene time of the first episode's start; earlier captures may arrive inside it
     for seq in range(1, episodes + 1):
-        episode_id = f"{session}-{seq:03d}"
         start_ns = clock.to_unix_ns(epoch + int(t * 1e9))
         stop_ns = start_ns + int(duration_s * 1e9)
-        meta = EpisodeMeta(
-            episode_id=episode_id, embodiment=settings.embodiment, sides=tuple(settings.sides), task=settings.task,
-            collector=settings.collector, location=settings.location, rig_id=settings.rig_id, session=session,
-            software=SOFTWARE, clock_offset_ns=clock.offset_ns, start_unix_ns=start_ns, devices=settings.device_info,
-        )
-        partial = store.session_dir(session) / (episode_id + PARTIAL_SUFFIX)
-        writer = EpisodeFileWriter(partial, meta, settings.compression, settings.chunk_seconds, settings.fsync_seconds)
+        writer = settings.open_episode(store, session, seq, clock, start_ns)
         for d in devices:
             for r in d.latched():
                 writer.write(r.topic, r.payload, start_ns, start_ns)
@@ -69,7 +61,7 @@ def simulate_episodes(
             for r in d.sample(due.k / d.fps):
                 _write(writer, clock, d, r, due.receipt_mono_ns, start_ns, stop_ns)
             writer.tick(time.monotonic_ns())
-        out.append(finish_episode(writer, partial, start_ns, stop_ns, STATUS_COMPLETE))
+        out.append(finish_episode(writer, writer.path, start_ns, stop_ns, STATUS_COMPLETE))
         t += duration_s + gap_s
     return out
 

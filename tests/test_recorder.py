@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from app.config import load_rig_config
+from app.headless import wait_until_ready
 from app.wiring import build_recorder
 from recorder.format.manifest import read_manifest
 from recorder.recorder import CommandRefused, Recorder
@@ -17,12 +18,7 @@ from tests.conftest import CONFIGS, official_messages, official_summary
 
 
 def _ready(rec: Recorder, timeout: float = 10.0) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if all(d.state == "ok" for d in rec.status().devices):
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"devices not ready: {rec.status().devices}")
+    assert wait_until_ready(rec, timeout), f"devices not ready: {rec.status().devices}"
 
 
 def _record(rec: Recorder, seconds: float):

@@ -5,14 +5,13 @@ recorder's data folder. Every file is verified against its manifest's sha256 bef
 """
 from __future__ import annotations
 
-import hashlib
 import os
 import re
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from recorder.format.manifest import Manifest, manifest_path, read_manifest, write_manifest
+from recorder.format.manifest import Manifest, manifest_path, read_manifest, sha256_file, write_manifest
 
 RAW = "raw"
 _SAFE = re.compile(r"[^A-Za-z0-9_.-]+")
@@ -25,14 +24,6 @@ class StoreError(RuntimeError):
 def safe_name(text: str) -> str:
     """A folder name from free text ('Main Cafeteria' -> 'Main_Cafeteria'); never empty."""
     return _SAFE.sub("_", text).strip("._") or "unknown"
-
-
-def sha256_file(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 @dataclass(frozen=True)

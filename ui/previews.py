@@ -11,20 +11,16 @@ import cv2
 import numpy as np
 
 from devices import topics
+from recorder.format.hardware import upright
 from recorder.recorder import Recorder
 from recorder.tracking_monitor import REDUCE
-
-_UNROTATE = {90: cv2.ROTATE_90_COUNTERCLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_CLOCKWISE}
-
 
 def decode_rgb(jpeg: bytes, rotation: int = 0) -> np.ndarray | None:
     """Half-size RGB, turned back upright when the camera is mounted rotated."""
     bgr = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_REDUCED_COLOR_2)
     if bgr is None:
         return None
-    if rotation in _UNROTATE:
-        bgr = cv2.rotate(bgr, _UNROTATE[rotation])
-    return np.ascontiguousarray(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+    return np.ascontiguousarray(cv2.cvtColor(upright(bgr, rotation), cv2.COLOR_BGR2RGB))
 
 
 class PreviewWorker:

@@ -38,26 +38,12 @@ from devices.sim.hand_model import hand_skeleton
 from devices.sim.palm import PalmRenderer
 from devices.sim.render import CubeView, TrackingRenderer, default_camera_matrix
 from devices.sim.world import SimWorld
+from devices.frames import mounted
 from devices.wrist_cube import wrist_cube
 
 log = logging.getLogger(__name__)
 
-_ROTATE = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
 _SIDE_SEED = {"left": 1, "right": 2}
-
-
-def mounted(image: np.ndarray, rotation: int) -> np.ndarray:
-    """The upright image as a camera mounted rotated by `rotation` degrees delivers it.
-
-    Convention: the delivered frame is the upright view turned clockwise by `rotation`, so turning
-    a delivered frame counter-clockwise by `rotation` gives the upright view back.
-    """
-    if rotation == 0:
-        return image
-    try:
-        return cv2.rotate(image, _ROTATE[rotation])
-    except KeyError:
-        raise ValueError(f"rotation must be 0, 90, 180 or 270, got {rotation!r}") from None
 
 
 def encode_jpeg(image: np.ndarray, quality: int) -> bytes:

@@ -1,6 +1,7 @@
 """The JSON manifest beside each episode file, written atomically after the file is closed."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from dataclasses import asdict, dataclass, field
@@ -40,6 +41,15 @@ class Manifest:
         data = json.loads(text)
         known = set(cls.__dataclass_fields__)
         return cls(**{k: v for k, v in data.items() if k in known})
+
+
+def sha256_file(path: Path) -> str:
+    """The checksum the manifest's `sha256` holds, computed from the file on disk."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def manifest_path(episode_file: Path) -> Path:

@@ -4,7 +4,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-_UNROTATE = {90: cv2.ROTATE_90_COUNTERCLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_CLOCKWISE}
+from recorder.format.hardware import upright
 
 
 def policy_image(jpeg: bytes, rotation: int, size: int, quality: int) -> bytes:
@@ -12,8 +12,7 @@ def policy_image(jpeg: bytes, rotation: int, size: int, quality: int) -> bytes:
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("a palm frame is not a decodable JPEG")
-    if rotation in _UNROTATE:
-        img = cv2.rotate(img, _UNROTATE[rotation])
+    img = upright(img, rotation)
     h, w = img.shape[:2]
     s = min(h, w)
     y0, x0 = (h - s) // 2, (w - s) // 2
