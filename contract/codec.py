@@ -159,7 +159,8 @@ def encode(payload: Payload, timestamp_unix_ns: int) -> bytes:
             msg.joints.add(name=name, position=float(pos))
     elif isinstance(payload, CameraIntrinsics):
         K = np.asarray(payload.K, dtype=float).reshape(3, 3)
-        P = np.hstack([K, np.zeros((3, 1))])
+        R = np.eye(3) if payload.R is None else np.asarray(payload.R, dtype=float).reshape(3, 3)
+        P = np.hstack([K, np.zeros((3, 1))]) if payload.P is None else np.asarray(payload.P, dtype=float).reshape(3, 4)
         msg = CameraCalibration(
             frame_id=payload.frame_id,
             width=payload.width,
@@ -167,7 +168,7 @@ def encode(payload: Payload, timestamp_unix_ns: int) -> bytes:
             distortion_model=payload.distortion_model,
             D=list(payload.D),
             K=K.ravel().tolist(),
-            R=np.eye(3).ravel().tolist(),
+            R=R.ravel().tolist(),
             P=P.ravel().tolist(),
         )
     else:
@@ -210,6 +211,9 @@ def _decode_joints(data: bytes) -> JointPositions:
 
 def _decode_calibration(data: bytes) -> CameraIntrinsics:
     msg = CameraCalibration.FromString(data)
+    # A file from another program may leave R and P empty; an all-zero P is "not given" too.
+    R = np.array(msg.R).reshape(3, 3) if len(msg.R) == 9 else None
+    P = np.array(msg.P).reshape(3, 4) if len(msg.P) == 12 and any(msg.P) else None
     return CameraIntrinsics(
         width=msg.width,
         height=msg.height,
@@ -217,6 +221,8 @@ def _decode_calibration(data: bytes) -> CameraIntrinsics:
         D=tuple(msg.D),
         frame_id=msg.frame_id,
         distortion_model=msg.distortion_model,
+        R=R,
+        P=P,
     )
 
 

@@ -43,7 +43,13 @@ class JointPositions:
 
 @dataclass(frozen=True)
 class CameraIntrinsics:
-    """Pinhole intrinsics of a camera (plumb_bob distortion k1 k2 p1 p2 k3)."""
+    """Pinhole intrinsics of a camera (plumb_bob distortion k1 k2 p1 p2 k3).
+
+    R and P follow ROS sensor_msgs/CameraInfo (and foxglove.CameraCalibration): for one eye of a
+    stereo pair, R is its rectification rotation and P its 3x4 projection in the rectified frame,
+    with P[0, 3] = -fx' * baseline on the right eye (contract.stereo turns them back into the pair's
+    extrinsics). None: a mono camera (written as R = I, P = [K | 0]).
+    """
 
     width: int
     height: int
@@ -51,6 +57,8 @@ class CameraIntrinsics:
     D: tuple[float, ...]
     frame_id: str
     distortion_model: str = "plumb_bob"
+    R: np.ndarray | None = None  # (3, 3) rectification rotation
+    P: np.ndarray | None = None  # (3, 4) rectified projection
 
 
 @dataclass(frozen=True)

@@ -2,8 +2,12 @@
 from __future__ import annotations
 
 TRACKING_IMAGE = "/tracking/image"
-TRACKING_CALIBRATION = "/tracking/calibration"
-TRACKING_FRAME = "tracking_camera"
+TRACKING_CALIBRATION = "/tracking/calibration"  # a stereo camera: its left eye
+TRACKING_FRAME = "tracking_camera"  # a stereo camera: its left eye, the frame poses are given in
+# A stereo tracking camera (docs/FORMAT.md): /tracking/image frames are left|right side by side, each
+# eye the size of its calibration; the right eye's calibration is on its own topic.
+TRACKING_CALIBRATION_RIGHT = "/tracking/calibration_right"
+TRACKING_RIGHT_FRAME = "tracking_camera_right"
 ROBOT_BASE_FRAME = "robot_base"
 EVENTS = "/events"
 

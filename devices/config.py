@@ -76,6 +76,23 @@ class IntrinsicsConfig:
 
 
 @dataclass(kw_only=True)
+class StereoConfig:
+    """A stereo tracking camera delivering both eyes side by side (left|right) in one frame, e.g. a
+    ZED Mini at 2560x720. The device's `resolution` is the whole frame; each eye is half as wide.
+    The left eye's intrinsics are the device's `intrinsics`; poses are in the left eye's frame."""
+
+    layout: Literal["side_by_side"] = "side_by_side"
+    # The vendor's factory calibration (a ZED SN<serial>.conf INI file); when given it replaces the
+    # device's intrinsics and the fields below (devices/stereo_calibration.py reads it).
+    calibration_file: str | None = None
+    right_intrinsics: IntrinsicsConfig | None = None  # None with no file: the simulated default
+    # Extrinsics, right eye from left eye: x_right = R(rotation) @ x_left + translation. rotation is
+    # a Rodrigues vector (radians), translation in metres; the default is a ZED Mini's 63 mm baseline.
+    rotation: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    translation: list[float] = field(default_factory=lambda: [-0.063, 0.0, 0.0])
+
+
+@dataclass(kw_only=True)
 class TrackingCameraConfig(DeviceConfig):
     """The camera that watches the wrist cube(s)."""
 
@@ -87,6 +104,7 @@ class TrackingCameraConfig(DeviceConfig):
     rotation: Literal[0, 90, 180, 270] = 0
     jpeg_quality: int = 90  # simulated twin only
     intrinsics: IntrinsicsConfig | None = None  # None: simulated default (fx = fy = 0.7 * width)
+    stereo: StereoConfig | None = None  # None: a mono camera
     latency_ms: float = 40.0  # used only when the driver gives no buffer timestamp
     controls: CameraSettings = field(default_factory=CameraSettings)
     # Simulated twin only: what makes a real UVC camera's frames harder than a clean render. The
