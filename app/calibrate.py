@@ -1,10 +1,12 @@
 """`dexwild calibrate`: a camera's intrinsics from a recorded ChArUco board sequence (a video file,
 an image pattern or folder, or an episode .mcap), written as the `intrinsics:` block of the rig YAML
-with the quality figures as comments (docs/devices/calibration.md). Refuses, in one line that says
-what to do, when the sequence cannot give trustworthy intrinsics (devices/calibration.py).
+with the quality figures as comments (docs/devices/calibration.md). A stereo tracking camera (with a
+`stereo:` block; left|right side-by-side frames) gets both eyes and the pair's extrinsics, written as
+the `intrinsics:` (left eye) and `stereo:` blocks (devices/stereo_calibrate.py). Refuses, in one line
+that says what to do, when the sequence cannot give trustworthy intrinsics (devices/calibration.py).
 
-Recording the sequence live from the camera is not here yet: record it with the camera's own tool
-(or `dexwild record`, then give the episode), then calibrate from the file.
+Recording: record the board with `dexwild record` (a stereo camera's /tracking/image frames are
+left|right as delivered) or the camera's own tool, then calibrate from the file.
 """
 from __future__ import annotations
 
@@ -36,6 +38,12 @@ from devices.calibration import (
 )
 from devices.config import PalmCameraConfig, TrackingCameraConfig
 from devices.frame_sources import is_sequence_pattern
+from devices.stereo_calibrate import (
+    StereoCalibrationResult,
+    StereoGates,
+    calibrate_stereo,
+    detect_pair,
+)
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm"}
 DEFAULT_EVERY_VIDEO = 5  # consecutive video frames are near-duplicates; detection is the slow part
@@ -153,22 +161,42 @@ def read_frames(text: str, topic: str) -> tuple[Iterator[np.ndarray], bool]:
     return _video_frames(str(path), text), True
 
 
-def detect_all(frames: Iterator[np.ndarray], detector: BoardDetector, every: int,
-               resolution: tuple[int, int], camera: str) -> tuple[list[Detection], int]:
-    """Detections in every `every`th frame, and how many frames were looked at."""
-    detections: list[Detection] = []
-    looked = 0
+def _checked_frames(frames: Iterator[np.ndarray], every: int, resolution: tuple[int, int], camera: str,
+                    stereo: bool = False) -> Iterator[tuple[int, np.ndarray]]:
+    """Every `every`th frame with its number, each of the camera's configured size."""
     for i, frame in enumerate(frames):
         if i % every:
             continue
         size = (frame.shape[1], frame.shape[0])
         if size != tuple(resolution):
+            eyes = f" (both eyes side by side, 2 x {resolution[0] // 2}x{resolution[1]})" if stereo else ""
             raise CalibrationRefused(
-                f"frame {i} is {size[0]}x{size[1]} but {camera} records at {resolution[0]}x{resolution[1]}: "
+                f"frame {i} is {size[0]}x{size[1]} but {camera} records at {resolution[0]}x{resolution[1]}{eyes}: "
                 "record the board at the camera's configured resolution (intrinsics hold at one resolution only)")
-        detections.append(detector.detect(frame, i))
-        looked += 1
-    return detections, looked
+        yield i, frame
+
+
+def detect_all(frames: Iterator[np.ndarray], detector: BoardDetector, every: int,
+               resolution: tuple[int, int], camera: str) -> tuple[list[Detection], int]:
+    """Detections in every `every`th frame, and how many frames were looked at."""
+    detections = [detector.detect(frame, i) for i, frame in _checked_frames(frames, every, resolution, camera)]
+    return detections, len(detections)
+
+
+def detect_all_stereo(frames: Iterator[np.ndarray], detector: BoardDetector, every: int,
+                      resolution: tuple[int, int], camera: str) -> tuple[list[Detection], list[Detection], int]:
+    """Left- and right-half detections in every `every`th side-by-side frame, and how many were looked at."""
+    left: list[Detection] = []
+    right: list[Detection] = []
+    for i, frame in _checked_frames(frames, every, resolution, camera, stereo=True):
+        a, b = detect_pair(detector, frame, i)
+        left.append(a)
+        right.append(b)
+    return left, right, len(left)
+
+
+def is_stereo(cam: PalmCameraConfig | TrackingCameraConfig) -> bool:
+    return isinstance(cam, TrackingCameraConfig) and cam.stereo is not None
 
 
 # ---- the output ------------------------------------------------------------------------------
@@ -179,11 +207,36 @@ def _num(value: float, decimals: int) -> str:
     return "0.0" if text in ("-0.0", "") else text
 
 
+def _fit_comments(result: CalibrationResult, gates: Gates, eye: str = "") -> list[str]:
+    """The quality figures of one camera's (or one eye's, `eye` naming it) fit, as comment lines."""
+    std = result.std_intrinsics
+    tilted = sum(t > gates.tilt_deg for t in result.tilts_deg)
+    lead = f"# {eye}: " if eye else "# "
+    return [
+        f"{lead}RMS reprojection error {result.rms_px:.3f} px over {result.views} views"
+        + (f" ({result.dropped_outliers} outlier views dropped)" if result.dropped_outliers else ""),
+        (f"{lead}coverage {result.coverage:.0%} of a {gates.grid}x{gates.grid} image grid; {tilted} views tilted "
+         f"more than {gates.tilt_deg:g} deg (max {max(result.tilts_deg):.0f} deg)"),
+        (f"{lead}standard deviation: fx {std[0]:.2f} px ({std[0] / result.fx:.2%}), fy {std[1]:.2f} px "
+         f"({std[1] / result.fy:.2%}), cx {std[2]:.2f} px, cy {std[3]:.2f} px"),
+    ]
+
+
+def _intrinsics_lines(key: str, result: CalibrationResult, indent: str = "") -> list[str]:
+    """An IntrinsicsConfig block: `key:` then fx fy cx cy distortion."""
+    return [
+        f"{indent}{key}:",
+        f"{indent}  fx: {_num(result.fx, 3)}",
+        f"{indent}  fy: {_num(result.fy, 3)}",
+        f"{indent}  cx: {_num(result.cx, 3)}",
+        f"{indent}  cy: {_num(result.cy, 3)}",
+        f"{indent}  distortion: [{', '.join(_num(float(k), 8) for k in result.distortion)}]",
+    ]
+
+
 def intrinsics_yaml(result: CalibrationResult, cam: PalmCameraConfig | TrackingCameraConfig, spec: BoardSpec,
                     gates: Gates, frames: int, source: str) -> str:
     w, h = result.image_size
-    std = result.std_intrinsics
-    tilted = sum(t > gates.tilt_deg for t in result.tilts_deg)
     when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
     if isinstance(cam, TrackingCameraConfig):
         paste = [f"# Paste the intrinsics block below under the device `{cam.name}` in the rig YAML, indented",
@@ -195,20 +248,40 @@ def intrinsics_yaml(result: CalibrationResult, cam: PalmCameraConfig | TrackingC
         f"# dexwild calibrate: {cam.name} at {w}x{h}, {when}",
         f"# input: {source} ({frames} frames looked at)",
         f"# board: {spec.describe()}",
-        f"# RMS reprojection error {result.rms_px:.3f} px over {result.views} views"
-        + (f" ({result.dropped_outliers} outlier views dropped)" if result.dropped_outliers else ""),
-        f"# coverage {result.coverage:.0%} of a {gates.grid}x{gates.grid} image grid; {tilted} views tilted more than "
-        f"{gates.tilt_deg:g} deg (max {max(result.tilts_deg):.0f} deg)",
-        f"# standard deviation: fx {std[0]:.2f} px ({std[0] / result.fx:.2%}), fy {std[1]:.2f} px "
-        f"({std[1] / result.fy:.2%}), cx {std[2]:.2f} px, cy {std[3]:.2f} px",
+        *_fit_comments(result, gates),
         "# distortion: OpenCV plumb_bob k1 k2 p1 p2 k3",
         *paste,
-        "intrinsics:",
-        f"  fx: {_num(result.fx, 3)}",
-        f"  fy: {_num(result.fy, 3)}",
-        f"  cx: {_num(result.cx, 3)}",
-        f"  cy: {_num(result.cy, 3)}",
-        f"  distortion: [{', '.join(_num(float(k), 8) for k in result.distortion)}]",
+        *_intrinsics_lines("intrinsics", result),
+    ]
+    return "\n".join(lines) + "\n"
+
+
+def stereo_yaml(result: StereoCalibrationResult, cam: TrackingCameraConfig, spec: BoardSpec, gates: Gates,
+                frames: int, source: str) -> str:
+    """The left eye's `intrinsics:` block and the `stereo:` block (StereoConfig's fields), with figures."""
+    w, h = result.eye_size
+    when = datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+    lines = [
+        f"# dexwild calibrate: {cam.name}, stereo side by side at {2 * w}x{h} (2 eyes of {w}x{h}), {when}",
+        f"# input: {source} ({frames} frames looked at)",
+        f"# board: {spec.describe()}",
+        *_fit_comments(result.left, gates, "left eye"),
+        *_fit_comments(result.right, gates, "right eye"),
+        f"# stereo: RMS reprojection error {result.rms_px:.3f} px over {result.views} frames seen by both eyes"
+        + (f" ({result.dropped_outliers} outlier frames dropped)" if result.dropped_outliers else ""),
+        (f"# stereo: baseline {result.baseline_m * 1000:.2f} mm, eyes rotated {result.rotation_deg:.2f} deg from "
+         f"each other; rectified vertical error {result.vertical_rms_px:.3f} px RMS"),
+        "# distortion: OpenCV plumb_bob k1 k2 p1 p2 k3; rotation: Rodrigues vector (radians) and translation",
+        "# (metres) of the right eye from the left: x_right = R(rotation) @ x_left + translation",
+        f"# Paste both blocks below under the device `{cam.name}` in the rig YAML, indented to its other",
+        "# fields (replacing any intrinsics: and stereo: there; a stereo calibration_file would override",
+        "# these numbers). Valid at this resolution only.",
+        *_intrinsics_lines("intrinsics", result.left),
+        "stereo:",
+        "  layout: side_by_side",
+        *_intrinsics_lines("right_intrinsics", result.right, "  "),
+        f"  rotation: [{', '.join(_num(float(v), 8) for v in result.rotation_vector)}]",
+        f"  translation: [{', '.join(_num(float(v), 7) for v in result.T)}]",
     ]
     return "\n".join(lines) + "\n"
 
@@ -239,16 +312,34 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError("--max-rms must be above 0 and --min-views at least 4")
     gates = Gates(max_rms_px=args.max_rms, min_views=args.min_views)
     cam = find_camera(load_rig_config(Path(args.config)), args.camera)
+    if is_stereo(cam) and cam.resolution[0] % 2:
+        raise UsageError(f"{cam.name} has stereo (side by side) but an odd width {cam.resolution[0]}: its "
+                         "resolution is the whole frame, both eyes, twice one eye's width")
     frames, video = read_frames(args.input, camera_topic(cam))
     every = args.every or (DEFAULT_EVERY_VIDEO if video else 1)
+    out = Path(args.out) if args.out else Path(f"{cam.name}-intrinsics.yaml")
     try:
+        if is_stereo(cam):
+            return _main_stereo(cam, frames, every, spec, gates, out, args.input)
         detections, looked = detect_all(frames, BoardDetector(spec), every, cam.resolution, cam.name)
         result = calibrate_view(detections, spec, tuple(cam.resolution), gates, frames=looked)
     except CalibrationRefused as e:
         print(f"dexwild: error: {cam.name}: calibration refused: {e}", file=sys.stderr)
         return 1
-    out = Path(args.out) if args.out else Path(f"{cam.name}-intrinsics.yaml")
     _write(out, intrinsics_yaml(result, cam, spec, gates, looked, args.input))
     print(f"wrote {out}: {cam.name} fx {result.fx:.2f} fy {result.fy:.2f} cx {result.cx:.2f} cy {result.cy:.2f}, "
           f"RMS {result.rms_px:.3f} px over {result.views} views, coverage {result.coverage:.0%}")
+    return 0
+
+
+def _main_stereo(cam: TrackingCameraConfig, frames: Iterator[np.ndarray], every: int, spec: BoardSpec,
+                 gates: Gates, out: Path, source: str) -> int:
+    left, right, looked = detect_all_stereo(frames, BoardDetector(spec), every, cam.resolution, cam.name)
+    eye = (cam.resolution[0] // 2, cam.resolution[1])
+    result = calibrate_stereo(left, right, spec, eye, gates, StereoGates(max_rms_px=gates.max_rms_px), frames=looked)
+    _write(out, stereo_yaml(result, cam, spec, gates, looked, source))
+    print(f"wrote {out}: {cam.name} stereo: left fx {result.left.fx:.2f} fy {result.left.fy:.2f} RMS "
+          f"{result.left.rms_px:.3f} px, right fx {result.right.fx:.2f} fy {result.right.fy:.2f} RMS "
+          f"{result.right.rms_px:.3f} px, baseline {result.baseline_m * 1000:.2f} mm, stereo RMS "
+          f"{result.rms_px:.3f} px over {result.views} frames, vertical error {result.vertical_rms_px:.3f} px")
     return 0

@@ -13,11 +13,13 @@ from devices.real import parse_port
 from devices.config import (
     AnyDeviceConfig,
     GloveConfig,
+    IntrinsicsConfig,
     PalmCameraConfig,
     RobotConfig,
     SimulationConfig,
     TrackingCameraConfig,
 )
+from devices.stereo_calibration import BASELINE_MM, MAX_ROTATION_RAD, StereoCalibrationError, stereo_pair
 
 __all__ = [
     "BOUNDS",
@@ -125,6 +127,49 @@ def _num(value: float) -> str:
 def _check_bounds(obj: object, names: tuple[str, ...], prefix: str = "") -> None:
     for name in names:
         BOUNDS[name].check(prefix + name, getattr(obj, name))
+
+
+def _validate_intrinsics(intr: IntrinsicsConfig, at: str) -> None:
+    _check_bounds(intr, ("fx", "fy", "cx", "cy"), at)
+    if len(intr.distortion) not in DISTORTION_LENGTHS:
+        raise ConfigValueError(
+            f"{at}distortion", f"needs {_LENGTHS_TEXT} coefficients (as OpenCV), got {len(intr.distortion)}"
+        )
+    for k, value in enumerate(intr.distortion):
+        BOUNDS["distortion"].check(f"{at}distortion[{k}]", value)
+
+
+def _validate_stereo(d: TrackingCameraConfig, at: str) -> None:
+    """A stereo tracking camera's own checks (its ZED file is read by load_rig_config, once the
+    path is resolved)."""
+    stereo = d.stereo
+    assert stereo is not None
+    if d.rotation != 0:
+        raise ConfigValueError(f"{at}.rotation", f"a stereo camera must be mounted with rotation 0 (its eyes side "
+                                                 f"by side), got {d.rotation}")
+    if d.resolution[0] % 2:
+        raise ConfigValueError(f"{at}.resolution", f"a side-by-side stereo frame has an even width (two eyes), "
+                                                   f"got {d.resolution[0]}")
+    if stereo.calibration_file is not None:
+        if not stereo.calibration_file.strip():
+            raise ConfigValueError(f"{at}.stereo.calibration_file", "is empty: name the ZED SN<serial>.conf file")
+        for given, what in ((d.intrinsics, "intrinsics"), (stereo.right_intrinsics, "stereo.right_intrinsics")):
+            if given is not None:
+                raise ConfigValueError(f"{at}.stereo.calibration_file", f"gives both eyes' intrinsics: remove {what} "
+                                                                        "(or calibration_file)")
+    if stereo.right_intrinsics is not None:
+        _validate_intrinsics(stereo.right_intrinsics, f"{at}.stereo.right_intrinsics.")
+    for name in ("rotation", "translation"):
+        if len(getattr(stereo, name)) != 3:
+            raise ConfigValueError(f"{at}.stereo.{name}", f"needs 3 numbers (x, y, z), got {len(getattr(stereo, name))}")
+    for k, r in enumerate(stereo.rotation):
+        if not abs(r) < MAX_ROTATION_RAD:
+            raise ConfigValueError(f"{at}.stereo.rotation[{k}]", f"must be between -{MAX_ROTATION_RAD:g} and "
+                                                                 f"{MAX_ROTATION_RAD:g} rad (a Rodrigues vector), got {_num(r)}")
+    baseline_mm = 1000.0 * math.sqrt(sum(v * v for v in stereo.translation))
+    if not BASELINE_MM[0] <= baseline_mm <= BASELINE_MM[1]:
+        raise ConfigValueError(f"{at}.stereo.translation", f"gives a {baseline_mm:.4g} mm baseline: must be between "
+                               f"{BASELINE_MM[0] / 1000:g} and {BASELINE_MM[1] / 1000:g} m (metres, right eye from left)")
 
 
 @dataclass(kw_only=True)
@@ -276,15 +321,9 @@ class RigConfig:
             if isinstance(d, TrackingCameraConfig):
                 _check_bounds(d, ("optical_blur_px", "noise_sigma", "exposure_ms"), f"{at}.")
             if isinstance(d, TrackingCameraConfig) and d.intrinsics is not None:
-                intr, at_intr = d.intrinsics, f"{at}.intrinsics."
-                _check_bounds(intr, ("fx", "fy", "cx", "cy"), at_intr)
-                if len(intr.distortion) not in DISTORTION_LENGTHS:
-                    raise ConfigValueError(
-                        f"{at_intr}distortion",
-                        f"needs {_LENGTHS_TEXT} coefficients (as OpenCV), got {len(intr.distortion)}",
-                    )
-                for k, value in enumerate(intr.distortion):
-                    BOUNDS["distortion"].check(f"{at_intr}distortion[{k}]", value)
+                _validate_intrinsics(d.intrinsics, f"{at}.intrinsics.")
+            if isinstance(d, TrackingCameraConfig) and d.stereo is not None:
+                _validate_stereo(d, at)
 
     @staticmethod
     def _validate_image(d: PalmCameraConfig | TrackingCameraConfig, at: str) -> None:
@@ -359,6 +398,9 @@ def load_rig_config(path: str | os.PathLike[str], data_root_override: Path | Non
         config.data_root = from_file(config.data_root)
     socket = config.recorder.control_socket
     config.recorder.control_socket = from_file(socket) if socket else config.data_root / "control.sock"
+    for i, d in enumerate(config.devices):
+        if isinstance(d, TrackingCameraConfig) and d.stereo is not None and d.stereo.calibration_file:
+            _load_stereo_file(path, d, f"devices[{i}].stereo.calibration_file", from_file)
     # Checked here, once the path is resolved, so that a too-long path is one line before any device
     # starts (bind() would fail only after they did). Bytes, since sun_path holds the encoded path.
     size = len(os.fsencode(config.recorder.control_socket))
@@ -375,3 +417,19 @@ def load_rig_config(path: str | os.PathLike[str], data_root_override: Path | Non
             f"and the folder at most {MAX_SOCKET_PATH - SOCKET_STAGING_BYTES}; set recorder.control_socket to a shorter path",
         )
     return config
+
+
+def _load_stereo_file(path: str | os.PathLike[str], d: TrackingCameraConfig, at: str, from_file) -> None:
+    """Resolve a stereo camera's ZED file against the config's folder (as data_root) and read it
+    now, so that a missing or broken file is one line at load, not a disconnected camera later."""
+    assert d.stereo is not None and d.stereo.calibration_file
+    resolved = from_file(Path(d.stereo.calibration_file))
+    if not resolved.is_file():
+        raise ConfigError(os.fspath(path), field_line(path, at), at,
+                          f"no such file: {resolved} (the ZED SN<serial>.conf; a relative path is relative "
+                          "to this file's folder)")
+    d.stereo.calibration_file = os.fspath(resolved)
+    try:
+        stereo_pair(d)
+    except StereoCalibrationError as e:
+        raise ConfigError(os.fspath(path), field_line(path, at), at, str(e)) from None

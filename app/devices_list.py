@@ -34,6 +34,9 @@ def camera_lines(cameras: list[CameraInfo]) -> list[str]:
             out.append(f"    modes: unknown ({c.problem})")
         elif mjpg:
             out.append("    MJPG modes: " + "; ".join(mjpg))
+        elif yuyv := [m.text() for m in c.modes if m.pixel_format == "YUYV"]:
+            out.append("    MJPG modes: none; YUYV modes (recorded by encoding each frame once, which costs CPU): "
+                       + "; ".join(yuyv))
         else:
             others = sorted({m.pixel_format for m in c.modes})
             out.append("    MJPG modes: none (this camera cannot be recorded as is" +

@@ -30,6 +30,8 @@ def device_info(rig: RigConfig) -> dict[str, dict]:
             out[d.name].pop("driver", None)
         if getattr(d, "intrinsics", None) is not None:
             out[d.name]["intrinsics"] = asdict(d.intrinsics)
+        if getattr(d, "stereo", None) is not None:  # the calibration itself travels on its topics
+            out[d.name]["stereo"] = d.stereo.layout
     return out
 
 

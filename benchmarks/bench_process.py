@@ -7,6 +7,7 @@ on the episodes as recorded and again with tracking outliers injected into the t
 before the rest of the pipeline runs.
 
     .venv/bin/python benchmarks/bench_process.py [--episodes 4] [--seconds 10] [--depth 1.0 1.5]
+        [--config configs/sim-stereo.yaml]   (a stereo tracking camera: pose over both views)
 """
 from __future__ import annotations
 
@@ -100,8 +101,8 @@ def print_truth(clean: dict, outliers: dict, injected: int) -> None:
         print(f"  {name:<30} {n:>6}  {text:<24} {n2:>6}  {text2}")
 
 
-def simulate(tmp: Path, episodes: int, seconds: float, depth: list[float] | None) -> RawStore:
-    rig = load_rig_config(REPO / "configs/sim-single.yaml", tmp / "rec")
+def simulate(tmp: Path, config: Path, episodes: int, seconds: float, depth: list[float] | None) -> RawStore:
+    rig = load_rig_config(config, tmp / "rec")
     if depth:
         rig.simulation.cube_depth_m = (depth[0], depth[1])
     simulate_rig(rig, episodes, seconds)
@@ -224,15 +225,19 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--depth", type=float, nargs=2, metavar=("NEAR", "FAR"),
                     help="the wrist cube's distance band in metres (default: the simulation's)")
+    ap.add_argument("--config", type=Path, default=REPO / "configs/sim-single.yaml",
+                    help="a simulated single-hand (right) rig (default: configs/sim-single.yaml)")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     config = ProcessConfig()
     with tempfile.TemporaryDirectory(prefix="dexwild-process-bench-") as tmp:
         tmp = Path(tmp)
-        episodes = simulate(tmp, args.episodes, args.seconds, args.depth).episodes()
-        rig = load_rig_config(REPO / "configs/sim-single.yaml", tmp / "rec")
+        episodes = simulate(tmp, args.config, args.episodes, args.seconds, args.depth).episodes()
+        rig = load_rig_config(args.config, tmp / "rec")
         depth = args.depth or rig.simulation.cube_depth_m
-        print(f"{args.episodes} simulated episodes of {args.seconds:g} s (sim-single: 1280x720 tracking @ 60, "
+        cam = next(d for d in rig.devices if d.kind == "tracking_camera")
+        kind = f"{cam.resolution[0]}x{cam.resolution[1]} {'stereo side-by-side' if cam.stereo else 'mono'}"
+        print(f"{args.episodes} simulated episodes of {args.seconds:g} s ({args.config.stem}: {kind} tracking @ 60, "
               f"glove @ 120, 2 palm @ 60; cube {depth[0]:g}-{depth[1]:g} m away; stamps jittered up to "
               f"{rig.simulation.timestamp_jitter_ms:g} ms)")
         one_core(tmp, episodes, args.seconds, config)

@@ -98,3 +98,17 @@ devices:
       cx: 640.0           # REPLACE-ME: principal point x
       cy: 360.0           # REPLACE-ME: principal point y
       distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # REPLACE-ME: OpenCV k1, k2, p1, p2, k3
+
+  # A stereo tracking camera instead (a ZED Mini as a UVC camera, docs/devices/stereo.md): one
+  # device delivering both eyes side by side. Replace the tracking camera above with:
+  # - kind: tracking_camera
+  #   name: tracking
+  #   simulated: false
+  #   port: /dev/v4l/by-id/usb-REPLACE-ME-ZED-M-video-index0   # `dexwild devices list` names it
+  #   serial: REPLACE-ME                # the ZED's serial (its calibration file is SN<serial>.conf)
+  #   resolution: [2560, 720]           # the whole frame: two 1280x720 eyes, left|right
+  #   fps: 60
+  #   rotation: 0                       # a stereo camera must be mounted upright
+  #   stereo:
+  #     calibration_file: SN12345678.conf   # the factory file, relative to this file's folder
+  #     # or right_intrinsics / rotation / translation from `dexwild calibrate` (see rig-single.template.yaml)

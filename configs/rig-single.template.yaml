@@ -100,3 +100,23 @@ devices:
       cx: 640.0                       # REPLACE-ME: principal point x
       cy: 360.0                       # REPLACE-ME: principal point y
       distortion: [0.0, 0.0, 0.0, 0.0, 0.0]   # REPLACE-ME: OpenCV k1, k2, p1, p2, k3
+
+  # A stereo tracking camera instead (a ZED Mini as a UVC camera, docs/devices/stereo.md): one
+  # device delivering both eyes side by side. Replace the tracking camera above with:
+  # - kind: tracking_camera
+  #   name: tracking
+  #   simulated: false
+  #   port: /dev/v4l/by-id/usb-REPLACE-ME-ZED-M-video-index0   # `dexwild devices list` names it
+  #   serial: REPLACE-ME                # the ZED's serial (its calibration file is SN<serial>.conf)
+  #   resolution: [2560, 720]           # the whole frame: two 1280x720 eyes, left|right
+  #   fps: 60
+  #   rotation: 0                       # a stereo camera must be mounted upright
+  #   latency_ms: 40
+  #   stereo:
+  #     calibration_file: SN12345678.conf   # the factory file (https://calib.stereolabs.com/?SN=<serial>),
+  #                                         # relative to this file's folder; gives both eyes and the baseline
+  #     # Or, with our own stereo calibration instead of the file (`dexwild calibrate` writes these
+  #     # with `intrinsics:` above for the left eye):
+  #     # right_intrinsics: {fx: 700.0, fy: 700.0, cx: 640.0, cy: 360.0, distortion: [0, 0, 0, 0, 0]}
+  #     # rotation: [0.0, 0.0, 0.0]       # right eye from left, Rodrigues vector (radians)
+  #     # translation: [-0.063, 0.0, 0.0] # right eye from left (metres): x_right = R x_left + t

@@ -1,14 +1,10 @@
 """Camera intrinsics from a recorded ChArUco board sequence: detect, calibrate, judge.
 
 Pure functions on images (numpy arrays) and corner lists; reading files and writing the YAML is the
-command's job (app/calibrate.py, docs/devices/calibration.md). One *view* is one camera image: today
-a whole frame (a mono camera). A side-by-side stereo camera (the ZED Mini delivers left|right at
-2560x720) is two views per frame: `side_by_side_halves` cuts them, and each half calibrates on its
-own with `calibrate_view`. What stereo then needs on top: keep the frames where both halves have
->= min_corners, intersect the ChArUco ids seen in both halves (the same board corners), and run
-cv2.stereoCalibrate over those object points and the two image point lists with both mono
-intrinsics fixed (CALIB_FIX_INTRINSIC), which gives R, T between the halves; its RMS gets a gate
-like the mono one.
+command's job (app/calibrate.py, docs/devices/calibration.md). One *view* is one camera image: a
+whole frame for a mono camera. A side-by-side stereo camera (the ZED Mini delivers left|right at
+2560x720) is two views per frame: `side_by_side_halves` cuts them, each half calibrates on its own
+with `calibrate_view` (the same gates), and devices/stereo_calibrate.py then fits the pair.
 
 OpenCV >= 4.7 API (CharucoBoard, CharucoDetector, board.matchImagePoints, calibrateCameraExtended);
 calibrateCameraCharuco is gone in OpenCV 5.

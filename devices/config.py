@@ -38,7 +38,7 @@ class PalmCameraConfig(DeviceConfig):
     resolution: tuple[int, int] = (320, 240)
     fps: float = 60.0
     rotation: Literal[0, 90, 180, 270] = 0  # how the camera is mounted; frames are stored as delivered
-    jpeg_quality: int = 85  # simulated twin only (a real MJPG camera encodes itself)
+    jpeg_quality: int = 85  # simulated twin, and frames a real camera does not give as JPEG (YUYV, files)
     latency_ms: float = 30.0  # used only when the driver gives no buffer timestamp
     controls: CameraSettings = field(default_factory=CameraSettings)
 
@@ -102,7 +102,7 @@ class TrackingCameraConfig(DeviceConfig):
     resolution: tuple[int, int] = (1280, 720)
     fps: float = 60.0
     rotation: Literal[0, 90, 180, 270] = 0
-    jpeg_quality: int = 90  # simulated twin only
+    jpeg_quality: int = 90  # simulated twin, and frames a real camera does not give as JPEG (a ZED: YUYV)
     intrinsics: IntrinsicsConfig | None = None  # None: simulated default (fx = fy = 0.7 * width)
     stereo: StereoConfig | None = None  # None: a mono camera
     latency_ms: float = 40.0  # used only when the driver gives no buffer timestamp

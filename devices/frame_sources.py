@@ -70,8 +70,10 @@ class V4L2Source:
     live = True
 
     def __init__(self, name: str, node: str, port: str, resolution: tuple[int, int], fps: float,
-                 controls: CameraSettings) -> None:
+                 controls: CameraSettings, quality: int = 90) -> None:
         self.name, self.node, self.port = name, node, port
+        self.quality = int(quality)  # for frames the camera does not give as JPEG
+        self._raw = False
         self.resolution, self.fps, self.controls = tuple(resolution), fps, controls
         self._cap = None
         self._found: dict = {}
@@ -87,24 +89,38 @@ class V4L2Source:
             raise DeviceError(f"{self.name}: cannot open the camera at {self.port} ({self.node}): busy or not a camera")
         self._cap = cap
         w, h = self.resolution
-        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*"MJPG"))
-        cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
-        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
-        cap.set(cv2.CAP_PROP_FPS, self.fps)
-        cap.set(cv2.CAP_PROP_CONVERT_RGB, 0)  # hand us the MJPG bytes; never decode on the mini-PC
         cap.set(cv2.CAP_PROP_READ_TIMEOUT_MSEC, SELECT_TIMEOUT_S * 1000)  # where the backend has it
-        got = _fourcc_text(cap.get(cv2.CAP_PROP_FOURCC))
-        size = (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        got, size = self._ask(cap, "MJPG", convert_rgb=0)  # hand us the MJPG bytes; never decode
+        self._raw = False
         if got != "MJPG" or size != (w, h):
-            self.close()
-            raise DeviceError(f"{self.name}: the camera gives {got} {size[0]}x{size[1]}, not MJPG {w}x{h} "
-                              "(its MJPG modes: `dexwild devices list`)")
+            # A camera without MJPG at this size (a ZED Mini gives only YUYV): take the decoded
+            # colour frames and encode each once, which costs CPU (docs/devices/stereo.md).
+            got2, size2 = self._ask(cap, "YUYV", convert_rgb=1)
+            if got2 != "YUYV" or size2 != (w, h):
+                self.close()
+                raise DeviceError(f"{self.name}: the camera gives {got} {size[0]}x{size[1]}, not MJPG or YUYV {w}x{h} "
+                                  "(its modes: `dexwild devices list`)")
+            self._raw = True
+        cap.set(cv2.CAP_PROP_FPS, self.fps)  # after the format: setting one may reset the frame rate
         self._found = {
-            "source": "v4l2", "node": self.node, "jpeg": "passthrough",
+            "source": "v4l2", "node": self.node,
+            "jpeg": f"encoded once at quality {self.quality} (the camera gives YUYV)" if self._raw else "passthrough",
             "camera_fps": round(cap.get(cv2.CAP_PROP_FPS), 3),
             "read_timeout_s": _env_int(SELECT_TIMEOUT_ENV, 10),
             "controls": self._apply_controls(cap),
         }
+
+    def _ask(self, cap: Any, fourcc: str, convert_rgb: int) -> tuple[str, tuple[int, int]]:
+        """Ask for a pixel format at the configured size; returns what the camera then gives."""
+        import cv2
+
+        w, h = self.resolution
+        cap.set(cv2.CAP_PROP_FOURCC, cv2.VideoWriter_fourcc(*fourcc))
+        cap.set(cv2.CAP_PROP_FRAME_WIDTH, w)
+        cap.set(cv2.CAP_PROP_FRAME_HEIGHT, h)
+        cap.set(cv2.CAP_PROP_CONVERT_RGB, convert_rgb)
+        got = _fourcc_text(cap.get(cv2.CAP_PROP_FOURCC))
+        return got, (int(cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
 
     def _apply_controls(self, cap: Any) -> dict:
         """Set exposure and gain from the config and read back what the camera accepted."""
@@ -140,9 +156,10 @@ class V4L2Source:
         stamp = int(round(stamp_ms * 1e6)) if stamp_ms and stamp_ms > 0 else None
         if buf.ndim == 1 or buf.shape[0] == 1:  # the MJPG bytes as the camera encoded them
             return Frame(buf.tobytes(), stamp)
-        self._decoded += 1  # the backend decoded anyway: encode once so the file still holds JPEG
-        self._found["jpeg"] = "encoded once (the backend decoded the MJPG)"
-        return Frame(_encode(buf, 90), stamp)
+        self._decoded += 1  # YUYV, or the backend decoded anyway: encode once so the file holds JPEG
+        if not self._raw:
+            self._found["jpeg"] = f"encoded once at quality {self.quality} (the backend decoded the MJPG)"
+        return Frame(_encode(buf, self.quality), stamp)
 
     def close(self) -> None:
         if self._cap is not None:

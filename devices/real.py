@@ -8,6 +8,8 @@ replaying a site's footage), paced at the configured fps on the recorder clock.
 MJPG is passed through untouched (no decode or encode on the mini-PC). Capture times come from
 the driver's buffer timestamps where they pass the checks in devices/buffer_stamps.py; otherwise
 the recorder uses receipt minus latency_ms. describe() says which, for the episode metadata.
+A stereo tracking camera (a ZED Mini) is one UVC camera delivering both eyes side by side: its
+frame is stored as delivered, with both eyes' calibrations (devices/stereo_calibration.py).
 Gloves and robots have their own driver modules; a kind without one gets a MissingDriver.
 """
 from __future__ import annotations
@@ -17,11 +19,13 @@ import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
 from contract import topics
 from contract.samples import CameraIntrinsics, JpegImage
+from contract.stereo import baseline_m
 from devices.base import Device, DeviceError, Reading, TopicInfo
 from devices.buffer_stamps import DriverTimestamps
 from devices.clock import Clock
@@ -38,6 +42,7 @@ from devices.frame_sources import (
     resolve_v4l2,
 )
 from devices.registry import DRIVERS, DeviceContext, MissingDriver
+from devices.stereo_calibration import StereoCalibrationError, stereo_pair
 
 log = logging.getLogger(__name__)
 
@@ -90,16 +95,23 @@ def parse_port(port: object) -> CameraPort:
 
 
 class OpenCVCamera(Device):
-    """A UVC camera delivering MJPG, or a file standing in for one; frames are stored as delivered."""
+    """A UVC camera delivering MJPG, or a file standing in for one; frames are stored as delivered.
+
+    calibrations: (topic, calibration) pairs published latched with the first frame after every
+    open (a tracking camera's /tracking/calibration; a stereo one's right eye too). facts: what
+    describe() adds once the camera has opened (a stereo camera's layout and baseline).
+    """
 
     def __init__(self, cfg: PalmCameraConfig | TrackingCameraConfig, topic: str, frame: str, clock: Clock,
-                 calibration: CameraIntrinsics | None = None, roots: Roots = Roots()) -> None:
+                 calibrations: Sequence[tuple[str, CameraIntrinsics]] = (), roots: Roots = Roots(),
+                 facts: dict | None = None) -> None:
         self.cfg = cfg
         self.name = cfg.name
         self.latency_ns = int(cfg.latency_ms * 1e6)  # used by the recorder for frames without a stamp
         self.clock = clock
         self._topic, self._frame = topic, frame
-        self._calibration = calibration  # published latched on /tracking/calibration
+        self._calibrations = tuple(calibrations)
+        self._facts = dict(facts or {})
         self._roots = roots
         try:
             self.port: CameraPort | None = parse_port(cfg.port)
@@ -118,8 +130,7 @@ class OpenCVCamera(Device):
 
     def topics(self) -> list[TopicInfo]:
         out = [TopicInfo(self._topic, JpegImage, self.cfg.fps)]
-        if self._calibration is not None:
-            out.append(TopicInfo(topics.TRACKING_CALIBRATION, CameraIntrinsics, 0.0))
+        out += [TopicInfo(topic, CameraIntrinsics, 0.0) for topic, _ in self._calibrations]
         return out
 
     def _make_source(self) -> FrameSource:
@@ -130,7 +141,8 @@ class OpenCVCamera(Device):
         if kind == "video":
             return VideoFileSource(self.name, Path(value), self.cfg.jpeg_quality)
         node = resolve_v4l2(self.name, value, lambda s: find_cameras_by_serial(s, self._roots))
-        return V4L2Source(self.name, node, value, self.cfg.resolution, self.cfg.fps, self.cfg.controls)
+        return V4L2Source(self.name, node, value, self.cfg.resolution, self.cfg.fps, self.cfg.controls,
+                          self.cfg.jpeg_quality)
 
     def open(self) -> None:
         if self.port is None:
@@ -167,8 +179,8 @@ class OpenCVCamera(Device):
         self._bad_in_a_row = 0
         self.frames += 1
         out = [Reading(self._topic, JpegImage(frame.data, self._frame), capture)]
-        if self._calibration is not None and not self._sent_calibration:
-            out.append(Reading(topics.TRACKING_CALIBRATION, self._calibration, latched=True))
+        if not self._sent_calibration:
+            out += [Reading(topic, calibration, latched=True) for topic, calibration in self._calibrations]
             self._sent_calibration = True
         return out
 
@@ -193,7 +205,7 @@ class OpenCVCamera(Device):
         source = self._source  # read once: the device thread may close it meanwhile
         if source is None and not self._found:
             return {}
-        out = dict(self._found)
+        out = {**self._facts, **self._found}
         if source is not None:
             out.update(source.describe())  # what it has found since opening (e.g. frames encoded)
         if self.port is not None and self.port.kind == "v4l2":
@@ -213,9 +225,26 @@ def _palm_camera(cfg: PalmCameraConfig, ctx: DeviceContext) -> Device:
 
 @DRIVERS.real(TrackingCameraConfig)
 def _tracking_camera(cfg: TrackingCameraConfig, ctx: DeviceContext) -> Device:
+    if cfg.stereo is not None:
+        return _stereo_tracking_camera(cfg, ctx)
     if cfg.intrinsics is None:  # reported in the device's health; the rest of the rig still records
         return MissingDriver(cfg, "a real tracking camera needs calibrated intrinsics in the rig config")
     i = cfg.intrinsics
     K = np.array([[i.fx, 0, i.cx], [0, i.fy, i.cy], [0, 0, 1.0]])
     calibration = CameraIntrinsics(cfg.resolution[0], cfg.resolution[1], K, tuple(i.distortion), topics.TRACKING_FRAME)
-    return OpenCVCamera(cfg, topics.TRACKING_IMAGE, topics.TRACKING_FRAME, ctx.clock, calibration)
+    return OpenCVCamera(cfg, topics.TRACKING_IMAGE, topics.TRACKING_FRAME, ctx.clock,
+                        [(topics.TRACKING_CALIBRATION, calibration)])
+
+
+def _stereo_tracking_camera(cfg: TrackingCameraConfig, ctx: DeviceContext) -> Device:
+    """A stereo camera (e.g. a ZED Mini as a UVC camera): the side-by-side frame as delivered, with
+    both eyes' calibrations. The rig loader has made calibration_file absolute (and read it)."""
+    try:
+        left, right = stereo_pair(cfg)
+    except StereoCalibrationError as e:  # reported in health, as a mono camera without intrinsics
+        return MissingDriver(cfg, f"a real stereo tracking camera needs its calibration: {e}")
+    facts = {"stereo": cfg.stereo.layout, "baseline_m": round(baseline_m(left, right), 6)}
+    if cfg.stereo.calibration_file:
+        facts["calibration_file"] = Path(cfg.stereo.calibration_file).name
+    return OpenCVCamera(cfg, topics.TRACKING_IMAGE, topics.TRACKING_FRAME, ctx.clock,
+                        [(topics.TRACKING_CALIBRATION, left), (topics.TRACKING_CALIBRATION_RIGHT, right)], facts=facts)

@@ -13,7 +13,8 @@ plus `lead_s`). A message logged at L and published (captured) at P is delivered
 capture time M(P): the receipt minus the original (L - P) delay, scaled like every other interval.
 On a VirtualClock at speed 1 the replayed stamps are the original ones shifted by a constant.
 Messages of one device logged at the same instant (a tracking frame and its ground truth) come in
-one read, as they did. Latched topics (/tracking/calibration) are sent latched at every open.
+one read, as they did. Latched topics (/tracking/calibration, and a stereo camera's
+/tracking/calibration_right) are sent latched at every open.
 
 With `lead_s > 0` the device delivers its first messages at once on open (the "cue": previews and
 health show it while the replay waits to begin), then plays from E = open + lead_s; the timed
@@ -43,7 +44,7 @@ from contract.samples import CameraIntrinsics, JointPositions, JpegImage, JsonRe
 from devices.base import Device, DeviceError, Reading, TopicInfo
 from devices.clock import Clock
 
-LATCHED_TOPICS = frozenset({topics.TRACKING_CALIBRATION})
+LATCHED_TOPICS = frozenset({topics.TRACKING_CALIBRATION, topics.TRACKING_CALIBRATION_RIGHT})
 EXTRA_DEVICE = "replay"  # the device that replays topics no known device publishes
 SLICE_NS = 100_000_000  # a read returns at least this often, so its runner notices a stop
 MAX_SPEED = 1000.0
@@ -64,6 +65,7 @@ def _topic_slots() -> dict[str, tuple[Slot, type]]:
     out: dict[str, tuple[Slot, type]] = {
         topics.TRACKING_IMAGE: (("tracking_camera",), JpegImage),
         topics.TRACKING_CALIBRATION: (("tracking_camera",), CameraIntrinsics),
+        topics.TRACKING_CALIBRATION_RIGHT: (("tracking_camera",), CameraIntrinsics),  # a stereo camera's right eye
     }
     for s in _SIDES:
         for r in _ROLES:

@@ -91,7 +91,8 @@ class Recorder:
         self._free_gb = 0.0
         has_tracking = any(t.topic == topics.TRACKING_IMAGE for d in devices for t in d.topics())
         self.tracking = (
-            TrackingMonitor(lambda: self._latest.get(topics.TRACKING_IMAGE), tuple(settings.sides), self.clock)
+            TrackingMonitor(lambda: self._latest.get(topics.TRACKING_IMAGE), tuple(settings.sides), self.clock,
+                            stereo=any(t.topic == topics.TRACKING_CALIBRATION_RIGHT for d in devices for t in d.topics()))
             if has_tracking else None
         )
         self.writer_native_id: int | None = None

@@ -4,6 +4,10 @@ A thread of its own looks at the newest tracking frame a few times a second, dec
 size (libjpeg scales while decoding, so this costs a fraction of a full decode) and runs the ArUco
 detector. It only says "seen / not seen" and keeps the share of the current episode with the cube
 seen; the accurate pose comes later, on the server. It reads camera frames, never simulated truth.
+
+A stereo camera's frames hold both eyes side by side (left|right): each half is searched on its
+own (no marker can then be pieced together across the seam), a cube counts as seen when either eye
+sees it, and every corner stays in full-frame pixels, so the GUI draws them on the whole frame.
 """
 from __future__ import annotations
 
@@ -29,12 +33,16 @@ class TrackingState:
     episode_share: dict[str, float | None]  # per side: share of analysed frames of this episode with the cube seen
     checks_per_s: float
     corners: dict[int, list[list[float]]] = field(default_factory=dict)  # marker id -> 4 corners, full-size pixels
+    # A stereo camera: the markers its right eye sees, corners in full-frame pixels (right half);
+    # `corners` then holds the left eye's.
+    corners_right: dict[int, list[list[float]]] = field(default_factory=dict)
 
 
 class TrackingMonitor:
     def __init__(self, latest_frame: Callable[[], Stamped | None], sides: tuple[str, ...], clock: Clock | None = None,
-                 rate_hz: float = 8.0) -> None:
+                 rate_hz: float = 8.0, stereo: bool = False) -> None:
         self._latest = latest_frame
+        self._stereo = stereo  # frames are two eyes side by side
         self.clock = clock or Clock()
         self._ids = {s: set(wrist_cube(s).marker_ids) for s in sides}
         self._period = 1.0 / rate_hz
@@ -80,15 +88,26 @@ class TrackingMonitor:
             self._last_log_ns = item.log_time_ns
             self._analyse(item, self.clock.mono_ns())
 
+    def _detect(self, img: np.ndarray, x_offset: int = 0) -> dict[int, list[list[float]]]:
+        """Marker id -> its 4 corners in full-size pixels, for a reduced image whose left edge is
+        `x_offset` reduced pixels into the frame."""
+        corners, ids, _ = self._detector.detectMarkers(img)
+        if ids is None:
+            return {}
+        return {int(i): ((c.reshape(4, 2) + [x_offset, 0]) * REDUCE).tolist() for i, c in zip(ids.ravel(), corners)}
+
     def _analyse(self, item: Stamped, now: int) -> None:
         img = cv2.imdecode(np.frombuffer(item.payload.data, np.uint8), cv2.IMREAD_REDUCED_GRAYSCALE_2)
         if img is None:
             return
-        corners, ids, _ = self._detector.detectMarkers(img)
-        found = set() if ids is None else {int(i) for i in ids.ravel()}
+        if self._stereo:
+            half = img.shape[1] // 2
+            corners, right = self._detect(img[:, :half]), self._detect(img[:, half:], half)
+        else:
+            corners, right = self._detect(img), {}
+        found = set(corners) | set(right)
         seen = {s: bool(found & ids_) for s, ids_ in self._ids.items()}
         markers = {s: tuple(sorted(found & ids_)) for s, ids_ in self._ids.items()}
-        full = {} if ids is None else {int(i): (c.reshape(4, 2) * REDUCE).tolist() for i, c in zip(ids.ravel(), corners)}
         self._check_times = [t for t in self._check_times if now - t < 2_000_000_000] + [now]
         span_s = (now - self._check_times[0]) / 1e9
         rate = (len(self._check_times) - 1) / span_s if span_s > 0 else 0.0
@@ -99,7 +118,7 @@ class TrackingMonitor:
                     self._counts[s][0] += ok
                     self._counts[s][1] += 1
             share = _shares(self._counts) if self._counts is not None else {s: None for s in self._ids}
-            self._state = TrackingState(seen, markers, round(age, 3), share, round(rate, 2), full)
+            self._state = TrackingState(seen, markers, round(age, 3), share, round(rate, 2), corners, right)
 
 
 def _shares(counts: dict[str, list[int]]) -> dict[str, float | None]:

@@ -94,3 +94,49 @@ def virtual_recorder(rig: RigConfig) -> Iterator[Recorder]:
     with clock.attached():  # before open(): otherwise time runs free while nobody holds it
         with build_recorder(rig, clock) as rec:
             yield rec
+
+
+# ---- a ZED Mini factory calibration file (tests/test_zed_calibration.py, test_stereo_devices.py) ----
+import math  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+# A ZED Mini factory file as calib.stereolabs.com serves it (values of the kind such a file holds;
+# the HD mode is the one a 2560x720 side-by-side frame uses), written out by zed_conf_text.
+ZED_EYES = {  # mode: left fx fy cx cy, right fx fy cx cy
+    "2K": ((1400.36, 1400.12, 1103.07, 622.413), (1399.04, 1398.86, 1112.62, 614.2)),
+    "FHD": ((1400.36, 1400.12, 959.07, 541.413), (1399.04, 1398.86, 968.62, 533.2)),
+    "HD": ((700.18, 700.06, 639.535, 361.7065), (699.52, 699.43, 644.31, 357.6)),
+    "VGA": ((350.09, 350.03, 335.2675, 189.35325), (349.76, 349.715, 337.655, 187.3)),
+}
+ZED_D = ((-0.171204, 0.0254871, 0.000121315, -0.000326187, -0.000923122),
+          (-0.169981, 0.0241532, -0.000241012, 0.000105963, -0.000471855))
+
+
+def zed_conf_text() -> str:
+    lines = []
+    for mode, eyes in ZED_EYES.items():
+        for eye, K, D in zip(("LEFT", "RIGHT"), eyes, ZED_D):
+            lines += [f"[{eye}_CAM_{mode}]", *(f"{k}={v!r}" for k, v in zip(("fx", "fy", "cx", "cy"), K)),
+                      *(f"{k}={v!r}" for k, v in zip(("k1", "k2", "p1", "p2", "k3"), D)), ""]
+    lines += ["[STEREO]", "Baseline=62.9713"]
+    for mode in ZED_EYES:
+        lines += [f"TY_{mode}=0.0412", f"TZ_{mode}=-0.2172", f"CV_{mode}=0.00312", f"RX_{mode}=-0.00118", f"RZ_{mode}=0.00071"]
+    return "\n".join(lines + ["", "[MISC]", "Sensor_ID=2", ""])
+
+
+ZED_CONF = zed_conf_text()
+
+
+def rodrigues(r: np.ndarray) -> np.ndarray:
+    """Rodrigues' formula, written out (not cv2's) to check the file's rotation against."""
+    r = np.asarray(r, float)
+    theta = float(np.linalg.norm(r))
+    k = r / theta
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(theta) * Kx + (1 - math.cos(theta)) * Kx @ Kx
+
+
+def line_of(text: str, needle: str) -> int:
+    """The 1-based line of `text` that is exactly `needle`."""
+    return text.splitlines().index(needle) + 1

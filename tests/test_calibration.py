@@ -1,13 +1,17 @@
-"""`dexwild calibrate` and devices/calibration.py on rendered ChArUco views of a known camera.
+"""`dexwild calibrate`, devices/calibration.py and devices/stereo_calibrate.py on rendered ChArUco
+views of a known camera (mono) and of a known side-by-side stereo pair.
 
 The renderer: the board's image (OpenCV's own generateImage) is mapped into a 1280x720 pinhole camera
 with K = [900 0 640; 0 900 360] and a known radial distortion, by one remap per view: every camera
 pixel is undistorted (cv2.undistortPoints, so the distortion is OpenCV's own model exactly), then
 taken through the inverse board-to-camera homography into the board image. Then lens blur and noise.
+The stereo pair renders the same board pose through two such cameras (the right one at a known R, T
+from the left) and puts the two images side by side, as a ZED Mini delivers them.
 """
 from __future__ import annotations
 
 import math
+import re
 
 import cv2
 import numpy as np
@@ -19,6 +23,7 @@ from app.config import load_rig_config
 from contract import topics
 from contract.metadata import EpisodeMeta
 from contract.samples import JpegImage
+from contract.stereo import extrinsics
 from contract.writer import EpisodeFileWriter
 from devices.calibration import (
     BoardDetector,
@@ -33,6 +38,8 @@ from devices.calibration import (
     side_by_side_halves,
     tilt_deg,
 )
+from devices.stereo_calibrate import StereoGates, calibrate_stereo, detect_pair
+from devices.stereo_calibration import stereo_pair
 from tests.conftest import CONFIGS
 from tests.helpers import dexwild
 
@@ -45,14 +52,15 @@ BOARD_ARGS = ["--squares-x", "7", "--squares-y", "5", "--square", "0.04", "--mar
 
 
 class Camera:
-    """Renders a board at given poses through K and DIST."""
+    """Renders a board at given poses through a camera matrix and distortion (default K and DIST)."""
 
-    def __init__(self, spec: BoardSpec = SPEC, seed: int = 0) -> None:
-        self.spec = spec
+    def __init__(self, spec: BoardSpec = SPEC, seed: int = 0, K: np.ndarray = K, dist: np.ndarray = DIST,
+                 size: tuple[int, int] = (W, H)) -> None:
+        self.spec, self.K, self.size = spec, K, size
         self.texture = make_board(spec).generateImage((spec.squares_x * TEX_PX, spec.squares_y * TEX_PX), marginSize=0)
-        gx, gy = np.meshgrid(np.arange(W, dtype=np.float32), np.arange(H, dtype=np.float32))
+        gx, gy = np.meshgrid(np.arange(size[0], dtype=np.float32), np.arange(size[1], dtype=np.float32))
         pixels = np.stack([gx, gy], -1).reshape(-1, 1, 2)
-        self.ideal = cv2.undistortPoints(pixels, K, DIST, P=K).astype(np.float32)  # where each pixel looks
+        self.ideal = cv2.undistortPoints(pixels, K, dist, P=K).astype(np.float32)  # where each pixel looks
         # Board metres -> board-image pixels: a square edge at k * square lies at pixel k * TEX_PX - 0.5.
         self.to_texture = np.array([[TEX_PX / spec.square_m, 0, -0.5], [0, TEX_PX / spec.square_m, -0.5], [0, 0, 1]])
         self.rng = np.random.default_rng(seed)
@@ -60,18 +68,36 @@ class Camera:
     def pose(self, u: float, v: float, depth: float, tilt_x: float, tilt_y: float, roll: float):
         """The board's centre seen at pixel (u, v) at `depth` m, tilted (degrees) about x and y."""
         R = cv2.Rodrigues(np.radians([tilt_x, tilt_y, 0.0]))[0] @ cv2.Rodrigues(np.radians([0.0, 0.0, roll]))[0]
+        K = self.K
         centre = np.array([(u - K[0, 2]) / K[0, 0] * depth, (v - K[1, 2]) / K[1, 1] * depth, depth])
         half = np.array([self.spec.squares_x * self.spec.square_m / 2, self.spec.squares_y * self.spec.square_m / 2, 0])
         return R, centre - R @ half
 
     def render(self, u: float, v: float, depth: float, tilt_x: float, tilt_y: float, roll: float = 0.0) -> np.ndarray:
-        R, t = self.pose(u, v, depth, tilt_x, tilt_y, roll)
-        board_to_pixel = K @ np.column_stack([R[:, 0], R[:, 1], t])
-        maps = cv2.perspectiveTransform(self.ideal, self.to_texture @ np.linalg.inv(board_to_pixel)).reshape(H, W, 2)
-        img = cv2.remap(self.texture, maps, None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=150)
+        return self.render_pose(*self.pose(u, v, depth, tilt_x, tilt_y, roll))
+
+    def render_pose(self, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """The board with board-to-camera rotation R and translation t (metres)."""
+        board_to_pixel = self.K @ np.column_stack([R[:, 0], R[:, 1], t])
+        maps = cv2.perspectiveTransform(self.ideal, self.to_texture @ np.linalg.inv(board_to_pixel))
+        img = cv2.remap(self.texture, maps.reshape(self.size[1], self.size[0], 2), None, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_CONSTANT, borderValue=150)
         img = cv2.GaussianBlur(img, (0, 0), 0.7).astype(np.float32)
         img += self.rng.standard_normal(img.shape, dtype=np.float32) * 2.0
         return np.clip(img, 0, 255).astype(np.uint8)
+
+
+class StereoCamera:
+    """Two Cameras, the right one at x_right = R @ x_left + T: renders left|right side by side."""
+
+    def __init__(self, K1, D1, K2, D2, R, T, size: tuple[int, int] = (W, H), seed: int = 0) -> None:
+        self.left = Camera(seed=seed, K=K1, dist=D1, size=size)
+        self.right = Camera(seed=seed + 1, K=K2, dist=D2, size=size)
+        self.R, self.T = R, T
+
+    def render(self, u: float, v: float, depth: float, tilt_x: float, tilt_y: float, roll: float = 0.0) -> np.ndarray:
+        R, t = self.left.pose(u, v, depth, tilt_x, tilt_y, roll)  # placed as the left eye sees it
+        return np.hstack([self.left.render_pose(R, t), self.right.render_pose(self.R @ R, self.R @ t + self.T)])
 
 
 def _views(cam: Camera, n: int, seed: int, where=((100, 1180), (80, 640)), depth=(0.4, 1.0),
@@ -270,3 +296,161 @@ def test_command_writes_the_intrinsics_from_an_image_folder(good_images, tmp_pat
     assert r.stderr.count("\n") == 1 and "calibration refused: only 6 views" in r.stderr
     r = dexwild("calibrate", "--config", str(_rig(tmp_path)), "--camera", "nope", "--input", str(folder))
     assert r.returncode == 2 and "no camera named 'nope'" in r.stderr and "tracking" in r.stderr
+
+
+# ---- a side-by-side stereo camera ------------------------------------------------------------
+# A ZED Mini-like pair at 1280x720 per eye: fx ~700 (85 deg across), 63 mm baseline, eyes ~1 deg apart.
+K1 = np.array([[700.0, 0.0, 640.0], [0.0, 700.0, 360.0], [0.0, 0.0, 1.0]])
+K2 = np.array([[704.0, 0.0, 634.0], [0.0, 703.0, 363.0], [0.0, 0.0, 1.0]])
+D1, D2 = np.array([-0.08, 0.03, 0.0, 0.0, 0.0]), np.array([-0.07, 0.025, 0.0, 0.0, 0.0])
+R_LR = cv2.Rodrigues(np.radians([0.4, -0.8, 0.3]))[0]
+T_LR = np.array([-0.063, 0.0004, -0.0006])  # x_right = R_LR @ x_left + T_LR: the right eye 63 mm to the right
+
+
+def _angle_deg(Ra: np.ndarray, Rb: np.ndarray) -> float:
+    return math.degrees(float(np.linalg.norm(cv2.Rodrigues(Ra @ Rb.T)[0])))
+
+
+@pytest.fixture(scope="module")
+def stereo_frames() -> list[np.ndarray]:
+    # 40 views (fewer leave the principal points, and so the eyes' rotation, ~0.2 deg uncertain),
+    # closer than the mono ones so that the board fills more of the wider view.
+    cam = StereoCamera(K1, D1, K2, D2, R_LR, T_LR, seed=1)
+    return _views(cam, 40, seed=2, where=((150, 1180), (80, 640)), depth=(0.35, 0.8))
+
+
+def _detect_pairs(frames: list[np.ndarray]) -> tuple[list[Detection], list[Detection]]:
+    detector = BoardDetector(SPEC)
+    left, right = zip(*(detect_pair(detector, f, i) for i, f in enumerate(frames)))
+    return list(left), list(right)
+
+
+@pytest.fixture(scope="module")
+def stereo_pairs(stereo_frames) -> tuple[list[Detection], list[Detection]]:
+    return _detect_pairs(stereo_frames)
+
+
+def test_recovers_the_known_stereo_pair(stereo_pairs) -> None:
+    r = calibrate_stereo(*stereo_pairs, SPEC, (W, H))
+    assert r.left.fx == pytest.approx(700, rel=0.005) and r.left.fy == pytest.approx(700, rel=0.005)
+    assert r.right.fx == pytest.approx(704, rel=0.005) and r.right.fy == pytest.approx(703, rel=0.005)
+    assert r.baseline_m == pytest.approx(np.linalg.norm(T_LR), rel=0.005)
+    assert _angle_deg(r.R, R_LR) < 0.2 and r.rotation_deg == pytest.approx(_angle_deg(R_LR, np.eye(3)), abs=0.2)
+    assert r.rms_px < 0.5 and r.vertical_rms_px < 0.35 and r.views >= 30
+    R, t = extrinsics(*r.calibrations())  # the calibration messages an episode would carry
+    assert np.allclose(R, r.R, atol=1e-9) and np.allclose(t, r.T, atol=1e-9)
+
+
+def _stereo_refusal(left: list[Detection], right: list[Detection], spec: BoardSpec = SPEC, **gates) -> str:
+    with pytest.raises(CalibrationRefused) as info:
+        calibrate_stereo(left, right, spec, (W, H), stereo=StereoGates(**gates))
+    message = str(info.value)
+    assert "\n" not in message and ": " in message
+    return message
+
+
+def test_stereo_refusals(stereo_pairs) -> None:
+    left, right = stereo_pairs
+    empty = Detection(0, np.zeros(0, np.int32), np.zeros((0, 3), np.float32), np.zeros((0, 2), np.float32), 0)
+    # Each eye sees the board in 24 frames, but both together in at most 8 (of 40).
+    message = _stereo_refusal(left[:24] + [empty] * 16, [empty] * 16 + right[16:])
+    assert re.match(r"only [0-8] frames show >= 8 of the same corners in both halves, need 10: ", message)
+    # An eye's own gates come first, naming the eye.
+    assert _stereo_refusal(left, right[:8] + [empty] * 32).startswith("right eye: only 8 views")
+    # The board given 10x too small: the eyes' intrinsics do not change, the baseline does.
+    small = [Detection(d.index, d.ids, d.object_points / 10, d.image_points, d.markers) for d in left + right]
+    assert "baseline between the eyes is 6.3 mm, outside 10 mm .. 1000 mm: check --square/" in _stereo_refusal(
+        small[:40], small[40:])
+    message = _stereo_refusal(left, right, max_rotation_deg=0.5)
+    assert "eyes are rotated 0.9 deg from each other, above 0.5 deg" in message
+    assert "stereo RMS reprojection error 0.2" in _stereo_refusal(left, right, max_rms_px=0.1)
+
+
+def test_halves_that_do_not_match_fail_the_rectification_check(stereo_frames) -> None:
+    # Every other frame's right half 2 px lower: no one rotation between the eyes explains both, the
+    # stereo RMS stays under its 1 px gate (the error is shared by both eyes), the rows do not match.
+    shifted = [np.hstack([f[:, :W], np.roll(f[:, W:], 2 * (i % 2), axis=0)]) for i, f in enumerate(stereo_frames)]
+    found = re.match(r"after rectification matched corners are (\d\.\d\d) px apart vertically \(RMS\), above 0.5 px: ",
+                     _stereo_refusal(*_detect_pairs(shifted)))
+    assert found and 0.7 < float(found[1]) < 1.5
+
+
+def test_swapped_halves_are_refused(stereo_frames) -> None:
+    swapped = [np.hstack([f[:, W:], f[:, :W]]) for f in stereo_frames]
+    assert re.match(r"the right half's eye sits 6[23]\.\d mm left of the left half's eye: the halves are swapped",
+                    _stereo_refusal(*_detect_pairs(swapped)))
+
+
+@pytest.fixture(scope="module")
+def stereo_jpegs(stereo_frames, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stereo") / "frames"
+    folder.mkdir()
+    for i, f in enumerate(stereo_frames):
+        cv2.imwrite(str(folder / f"{i:04d}.jpg"), f, [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return folder
+
+
+def _stereo_rig(tmp_path, extra: str = "    stereo:\n      layout: side_by_side\n", name: str = "rig.yaml"):
+    """sim-single with its tracking camera (the last device) as a 2560x720 side-by-side stereo camera."""
+    path = _rig(tmp_path)
+    text = path.read_text().replace("resolution: [1280, 720]", "resolution: [2560, 720]")
+    path.with_name(name).write_text(text + extra)
+    return path.with_name(name)
+
+
+def _calibrate_stereo_cli(tmp_path, rig, source, out, *more: str):
+    r = dexwild("calibrate", "--config", str(rig), "--camera", "tracking", "--input", str(source), "--out", str(out),
+                *BOARD_ARGS, *more)
+    assert r.returncode == 0 and "stereo: left fx" in r.stdout and "vertical error" in r.stdout, r.stderr
+    return yaml.safe_load(out.read_text())
+
+
+def test_command_calibrates_a_stereo_camera_and_its_blocks_paste_into_the_rig(stereo_jpegs, tmp_path) -> None:
+    out = tmp_path / "tracking.yaml"
+    block = _calibrate_stereo_cli(tmp_path, _stereo_rig(tmp_path), stereo_jpegs, out)
+    text = out.read_text()
+    assert all(f in text for f in ("# left eye: RMS", "# right eye: RMS", "# stereo: baseline 6", "2 eyes of 1280x720"))
+    assert block["intrinsics"]["fx"] == pytest.approx(700, rel=0.005)
+    assert set(block["stereo"]) == {"layout", "right_intrinsics", "rotation", "translation"}
+    assert block["stereo"]["right_intrinsics"]["fx"] == pytest.approx(704, rel=0.005)
+    assert np.linalg.norm(block["stereo"]["translation"]) == pytest.approx(np.linalg.norm(T_LR), rel=0.005)
+    assert _angle_deg(cv2.Rodrigues(np.array(block["stereo"]["rotation"]))[0], R_LR) < 0.2
+
+    # Pasted under the device, which then has no stereo: block of its own: the rig loads with them.
+    rig = _stereo_rig(tmp_path, "".join("    " + line + "\n" for line in text.splitlines()), "pasted.yaml")
+    cam = next(d for d in load_rig_config(rig).devices if d.name == "tracking")
+    assert cam.intrinsics.fx == pytest.approx(block["intrinsics"]["fx"], abs=1e-3)
+    assert cam.stereo.right_intrinsics.cy == pytest.approx(block["stereo"]["right_intrinsics"]["cy"], abs=1e-3)
+    assert cam.stereo.right_intrinsics.distortion == pytest.approx(block["stereo"]["right_intrinsics"]["distortion"])
+    assert cam.stereo.rotation == pytest.approx(block["stereo"]["rotation"], abs=1e-8)
+    assert cam.stereo.translation == pytest.approx(block["stereo"]["translation"], abs=1e-7)
+    # ... and the camera's calibration messages (what the device publishes) carry that pair.
+    R, t = extrinsics(*stereo_pair(cam))
+    assert _angle_deg(R, R_LR) < 0.2 and np.linalg.norm(t) == pytest.approx(np.linalg.norm(T_LR), rel=0.005)
+
+    # One eye's frames for a stereo camera: refused in one line saying what a frame must be.
+    single = tmp_path / "left"
+    single.mkdir()
+    for p in sorted(stereo_jpegs.iterdir())[:3]:
+        cv2.imwrite(str(single / p.name), cv2.imread(str(p))[:, :W])
+    r = dexwild("calibrate", "--config", str(_stereo_rig(tmp_path)), "--camera", "tracking", "--input", str(single),
+                "--out", str(tmp_path / "no.yaml"), *BOARD_ARGS)
+    assert r.returncode == 1 and r.stderr.count("\n") == 1 and not (tmp_path / "no.yaml").exists()
+    assert "frame 0 is 1280x720 but tracking records at 2560x720 (both eyes side by side, 2 x 1280x720)" in r.stderr
+
+
+def test_a_stereo_sequence_recorded_with_dexwild_record_calibrates(stereo_jpegs, tmp_path) -> None:
+    # The docs' procedure: record the board with `dexwild record` (the real camera, here replaying
+    # the frames, needs some calibration to open: placeholders), then calibrate from the episode.
+    placeholder = "{fx: 900.0, fy: 900.0, cx: 640.0, cy: 360.0}"
+    rig = _stereo_rig(tmp_path, "").read_text().replace("    simulated: true\n    resolution: [2560", (
+        f"    simulated: false\n    port: {stereo_jpegs}/%04d.jpg\n    intrinsics: {placeholder}\n"
+        f"    stereo:\n      right_intrinsics: {placeholder}\n    resolution: [2560"))
+    (tmp_path / "record.yaml").write_text(rig)
+    r = dexwild("record", "--config", str(tmp_path / "record.yaml"), "--data-root", str(tmp_path / "data"),
+                "--episodes", "1", "--duration", "2", "--no-stdin")
+    assert r.returncode == 0, r.stderr
+    (episode,) = (tmp_path / "data").glob("*/*.mcap")  # /tracking/image: the 40 frames, looped, as delivered
+    block = _calibrate_stereo_cli(tmp_path, tmp_path / "record.yaml", episode, tmp_path / "t.yaml", "--every", "1")
+    assert block["intrinsics"]["fx"] == pytest.approx(700, rel=0.005)
+    assert np.linalg.norm(block["stereo"]["translation"]) == pytest.approx(np.linalg.norm(T_LR), rel=0.005)

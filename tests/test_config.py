@@ -13,7 +13,7 @@ from devices.config import GloveConfig, PalmCameraConfig, RobotConfig, TrackingC
 from tests.helpers import error_of, write
 
 CONFIGS = Path(__file__).resolve().parent.parent / "configs"
-SHIPPED = ["sim-single", "sim-bimanual", "sim-robot", "rig-single.template", "rig-bimanual.template"]
+SHIPPED = ["sim-single", "sim-stereo", "sim-bimanual", "sim-robot", "rig-single.template", "rig-bimanual.template"]
 
 # A small valid rig; the line numbers below refer to it (line 1 is `rig:`).
 BASE = """\

@@ -34,11 +34,13 @@ from devices.config import (
 )
 from contract.hands import hand_joints
 from contract.samples import CameraIntrinsics, JointPositions, JpegImage, JsonRecord, Pose, Skeleton
+from contract.stereo import baseline_m, extrinsics
 from devices.sim.geometry import quat_from_matrix
 from devices.sim.hand_model import hand_skeleton
 from devices.sim.palm import PalmRenderer
 from devices.sim.render import CubeView, TrackingRenderer, default_camera_matrix
 from devices.registry import DRIVERS, DeviceContext
+from devices.stereo_calibration import stereo_pair
 from devices.sim.world import SimWorld
 from contract.frames import mounted
 from contract.wrist_cube import wrist_cube
@@ -46,6 +48,9 @@ from contract.wrist_cube import wrist_cube
 log = logging.getLogger(__name__)
 
 _SIDE_SEED = {"left": 1, "right": 2}
+# The right eye's sensor noise is the renderer's noise tile read at another per-frame offset (half
+# its 61 x 61 cycle away), so the two eyes of one frame never carry the same noise.
+_RIGHT_NOISE_KEY = 1861
 
 
 def encode_jpeg(image: np.ndarray, quality: int) -> bytes:
@@ -178,6 +183,13 @@ class SimTrackingCamera(SimDevice):
     configured `rotation` (see :func:`mounted`). The intrinsics published on /tracking/calibration,
     and the ground-truth poses in frame "tracking_camera", refer to the unrotated sensor image
     (width x height = `resolution`); a consumer turns a frame back by `rotation` before using them.
+
+    Stereo (`stereo:`, e.g. a ZED Mini at 2560x720): each eye is half the frame wide. The left eye
+    renders as a mono camera of that size; the right one the same scene with every cube moved into
+    its frame (x_right = R x_left + t) through its own intrinsics, noise and blur; the frame is
+    left|right. The background is one texture in both eyes (a backdrop at infinity). Both
+    calibrations come from stereo_pair, as the real camera's; ground truth stays in the left eye's
+    frame. Mounting rotations are refused with stereo.
     """
 
     def __init__(self, config: TrackingCameraConfig, world: SimWorld, epoch_mono_ns: int, sides: Sequence[str],
@@ -188,6 +200,14 @@ class SimTrackingCamera(SimDevice):
         if missing:
             raise ValueError(f"{self.name}: the world has no {missing} hand (sides: {world.sides})")
         self.sides = tuple(sides)
+        self._half_exposure_s = 0.5e-3 * float(config.exposure_ms)
+        self._cubes = {s: wrist_cube(s) for s in self.sides}
+        self._forced_occlusion: dict[str, bool] = {}
+        self.right_renderer: TrackingRenderer | None = None
+        self.right_calibration: CameraIntrinsics | None = None
+        if config.stereo is not None:
+            self._init_stereo(config, world)
+            return
         width, height = config.resolution
         if config.intrinsics is None:
             K = default_camera_matrix(width, height)
@@ -198,14 +218,35 @@ class SimTrackingCamera(SimDevice):
                 log.warning("%s: the simulated camera renders without distortion; ignoring %s", self.name, i.distortion)
         K.setflags(write=False)
         self.K = K
-        self.renderer = TrackingRenderer(width, height, K, seed=world.config.seed,
-                                         blur_px=config.optical_blur_px, noise_sigma=config.noise_sigma)
-        self._half_exposure_s = 0.5e-3 * float(config.exposure_ms)
-        self._cubes = {s: wrist_cube(s) for s in self.sides}
+        self.renderer = self._renderer(width, height, K)
         self._calibration = CameraIntrinsics(
             width=width, height=height, K=K, D=(0.0, 0.0, 0.0, 0.0, 0.0), frame_id=topics.TRACKING_FRAME
         )
-        self._forced_occlusion: dict[str, bool] = {}
+
+    def _renderer(self, width: int, height: int, K: np.ndarray) -> TrackingRenderer:
+        c = self.config
+        return TrackingRenderer(width, height, K, seed=self.world.config.seed,
+                                blur_px=c.optical_blur_px, noise_sigma=c.noise_sigma)
+
+    def _init_stereo(self, config: TrackingCameraConfig, world: SimWorld) -> None:
+        if config.rotation != 0:
+            raise ValueError(f"{self.name}: a stereo camera cannot be mounted rotated (rotation "
+                             f"{config.rotation}): its eyes would no longer be side by side; use rotation 0")
+        width, height = config.resolution
+        if width % 2:
+            raise ValueError(f"{self.name}: a side-by-side frame {width} pixels wide does not split into two eyes")
+        eye_w = width // 2
+        default = default_camera_matrix(eye_w, height)
+        left, right = stereo_pair(config, default_K=default)
+        if any(abs(d) > 0 for d in (*left.D, *right.D)):
+            log.warning("%s: the simulated camera renders without distortion; publishing none", self.name)
+            left, right = stereo_pair(config, default_K=default, undistorted=True)
+        self._calibration, self.right_calibration = left, right
+        self._R_rl, self._t_rl = extrinsics(left, right)  # what the published calibrations say is what is drawn
+        self.K = np.array(left.K, np.float64)
+        self.K.setflags(write=False)
+        self.renderer = self._renderer(eye_w, height, self.K)
+        self.right_renderer = self._renderer(eye_w, height, np.array(right.K, np.float64))
 
     def occlude(self, side: str, occluded: bool | None) -> None:
         """Force the occluder in front of a cube on (True) or off (False), or back to the scene (None).
@@ -227,16 +268,31 @@ class SimTrackingCamera(SimDevice):
             TopicInfo(topics.TRACKING_IMAGE, JpegImage, self.fps),
             TopicInfo(topics.TRACKING_CALIBRATION, CameraIntrinsics, 0.0),
         ]
+        if self.right_calibration is not None:
+            out.append(TopicInfo(topics.TRACKING_CALIBRATION_RIGHT, CameraIntrinsics, 0.0))
         for s in self.sides:
             out.append(TopicInfo(topics.sim_wrist_pose(s), Pose, self.fps))
             out.append(TopicInfo(topics.sim_cube_visibility(s), JsonRecord, self.fps))
         return out
 
     def latched(self) -> list[Reading]:
-        return [Reading(topics.TRACKING_CALIBRATION, self._calibration, latched=True)]
+        out = [Reading(topics.TRACKING_CALIBRATION, self._calibration, latched=True)]
+        if self.right_calibration is not None:
+            out.append(Reading(topics.TRACKING_CALIBRATION_RIGHT, self.right_calibration, latched=True))
+        return out
+
+    def describe(self) -> dict:
+        if self.right_calibration is None:
+            return {}
+        return {"stereo": self.config.stereo.layout,
+                "baseline_m": round(baseline_m(self._calibration, self.right_calibration), 6)}
+
+    def _to_right(self, R: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A pose in the left eye's frame -> the same pose in the right eye's."""
+        return self._R_rl @ R, self._R_rl @ p + self._t_rl
 
     def render(self, t: float) -> tuple[np.ndarray, list[dict]]:
-        """The unrotated frame at scene time t and the per-side visibility records."""
+        """The unrotated frame at scene time t (stereo: left|right) and the per-side visibility records."""
         w = self.world
         forced = self._forced_occlusion
         e = self._half_exposure_s  # the shutter is open from t - e to t + e: motion blur
@@ -245,12 +301,27 @@ class SimTrackingCamera(SimDevice):
                      (w.cube_in_camera(s, t - e), w.cube_in_camera(s, t + e)) if e > 0 else None)
             for s in self.sides
         ]
-        frame, seen = self.renderer.render(views, noise_key=int(round(t * self.fps)))
-        records = [
-            {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}
-            for v, sn in zip(views, seen)
+        key = int(round(t * self.fps))
+        frame, seen = self.renderer.render(views, noise_key=key)
+        if self.right_renderer is None:
+            records = [
+                {"visible": sn.visible, "occluded": v.occluded, "in_view": sn.in_view, "faces": list(sn.faces)}
+                for v, sn in zip(views, seen)
+            ]
+            return frame, records
+        right_views = [
+            CubeView(v.cube, *self._to_right(v.R, v.p), v.occluded,
+                     None if v.shutter is None else tuple(self._to_right(R, p) for R, p in v.shutter))
+            for v in views
         ]
-        return frame, records
+        right, seen_right = self.right_renderer.render(right_views, noise_key=key + _RIGHT_NOISE_KEY)
+        # Seen in either eye counts as seen; what each eye shows is kept beside it.
+        records = [
+            {"visible": sl.visible or sr.visible, "occluded": v.occluded, "in_view": sl.in_view or sr.in_view,
+             "faces": sorted(set(sl.faces) | set(sr.faces)), "faces_left": list(sl.faces), "faces_right": list(sr.faces)}
+            for v, sl, sr in zip(views, seen, seen_right)
+        ]
+        return np.hstack([frame, right]), records
 
     def sample(self, t: float) -> list[Reading]:
         frame, records = self.render(t)

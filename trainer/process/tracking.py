@@ -12,6 +12,11 @@ rate the caller needs (all of them by default), a single face's two-fold pose am
 by continuity (Viterbi over the whole sequence), then short runs that jump implausibly are marked
 invalid (tracking_temporal). Invalid frames hold NaN, never a held or sentinel pose.
 
+A stereo camera (StereoCameraModel: the episode has /tracking/calibration_right, its frames are
+left|right side by side) is tracked over both views (tracking_stereo): markers found and refined in
+each half, one pose fitted to the corners of both eyes, in the left eye's frame. Its frames are
+always decoded at full size (half_decode_marker_px applies to mono cameras only).
+
 The settings and reasons live in tracking_config; every public name of the modules above is
 importable from here.
 """
@@ -28,7 +33,7 @@ from scipy.spatial.transform import Rotation
 from contract import topics as T
 from contract.wrist_cube import WristCube, wrist_cube
 from contract.reader import EpisodeReader
-from trainer.process.tracking_camera import CameraModel
+from trainer.process.tracking_camera import CameraModel, StereoCameraModel, camera_from_reader
 from trainer.process.tracking_config import (
     BAD_FRAME,
     JUMP_REJECTED,
@@ -41,16 +46,19 @@ from trainer.process.tracking_config import (
 from trainer.process.tracking_corners import refine_corners
 from trainer.process.tracking_pose import Observation, solve_pose
 from trainer.process.tracking_search import MarkerFinder, Prediction
+from trainer.process.tracking_stereo import StereoMarkerFinder, for_side, solve_stereo_pose
 from trainer.process.tracking_temporal import reject_jumps, resolve_ambiguity
 
 _resolve_ambiguity = resolve_ambiguity  # the name the tests have always used
 
 __all__ = [
-    "BAD_FRAME", "JUMP_REJECTED", "NOT_DETECTED", "POOR_FIT", "TOO_FEW_MARKERS", "CameraModel",
-    "EpisodeTracker", "Observation", "TrackingConfig", "TrackingError", "WristTrack", "WristTracker",
-    "camera_fps", "refine_corners", "reject_jumps", "resolve_ambiguity", "track_episode", "track_reader",
-    "tracking_frames",
+    "BAD_FRAME", "JUMP_REJECTED", "NOT_DETECTED", "POOR_FIT", "TOO_FEW_MARKERS", "Camera", "CameraModel",
+    "EpisodeTracker", "Observation", "StereoCameraModel", "TrackingConfig", "TrackingError", "WristTrack",
+    "WristTracker", "camera_fps", "camera_from_reader", "refine_corners", "reject_jumps", "resolve_ambiguity",
+    "track_episode", "track_reader", "tracking_frames",
 ]
+
+Camera = CameraModel | StereoCameraModel  # what the trackers take
 
 
 @dataclass(eq=False)
@@ -65,6 +73,7 @@ class WristTrack:
     n_faces: np.ndarray  # (N,) int
     reprojection_px: np.ndarray  # (N,) NaN where no pose
     reasons: dict[str, int] = field(default_factory=dict)  # why frames are invalid: reason -> count
+    n_views: np.ndarray | None = None  # (N,) int: eyes the pose rests on (stereo 1-2, mono 1; 0: no pose)
 
     @property
     def tracked_share(self) -> float:
@@ -83,12 +92,15 @@ class _SideState:
 class WristTracker:
     """Stateful per-episode tracker of one or two wrist cubes in one tracking camera's frames."""
 
-    def __init__(self, camera: CameraModel, sides: Sequence[str], config: TrackingConfig | None = None) -> None:
+    def __init__(self, camera: Camera, sides: Sequence[str], config: TrackingConfig | None = None) -> None:
         self.camera = camera
         self.config = config or TrackingConfig()
         self.sides = tuple(sides)
         self.cubes: dict[str, WristCube] = {s: wrist_cube(s) for s in self.sides}
-        self._finder = MarkerFinder(camera, self.cubes, self.config)
+        self.stereo = isinstance(camera, StereoCameraModel)
+        self._finder: MarkerFinder | StereoMarkerFinder = (
+            StereoMarkerFinder(camera, self.cubes, self.config) if isinstance(camera, StereoCameraModel)
+            else MarkerFinder(camera, self.cubes, self.config))
         self.last_reasons: dict[str, str | None] = {s: None for s in self.sides}
         self.last_scale = 1.0  # the size the last frame was decoded at (1.0 or 0.5)
         self.reset()
@@ -124,19 +136,25 @@ class WristTracker:
         w, h = self.camera.delivered_size
         expected = (h, w) if scale == 1.0 else (-(-h // 2), -(-w // 2))  # libjpeg rounds a halved size up
         if image.shape[:2] != expected:
-            raise TrackingError(f"frame is {image.shape[1]}x{image.shape[0]} at scale {scale:g}, the calibration "
-                                f"says {w}x{h} (rotation {self.camera.rotation})")
+            raise TrackingError(_size_mismatch(image.shape[1], image.shape[0], scale, self.camera))
         predictions = self._predictions(self._frame)
         cfg = self.config
         search_all = len(predictions) < len(self.sides) or bool(
             cfg.full_search_every and self._frame % cfg.full_search_every == 0)
-        markers, reliable = self._finder.find(image, scale, predictions, search_all)
+        if isinstance(self._finder, StereoMarkerFinder):
+            views = self._finder.find(image, predictions, search_all)
+        else:
+            markers, reliable = self._finder.find(image, scale, predictions, search_all)
         out: dict[str, Observation | None] = {}
         for side in self.sides:
-            found = {i: c for i, c in markers.items() if self._finder.side_of[i] == side}
             st = self._state[side]
-            recent = st.R is not None and self._frame - st.frame <= cfg.ambiguity_recent_frames
-            obs, reason = solve_pose(found, reliable, self.cubes[side], self.camera, cfg, st.R if recent else None)
+            last_R = st.R if st.R is not None and self._frame - st.frame <= cfg.ambiguity_recent_frames else None
+            if isinstance(self._finder, StereoMarkerFinder):
+                mine = tuple(for_side(v, self._finder.side_of, side) for v in views)
+                obs, reason = solve_stereo_pose(mine, self.cubes[side], self.camera, cfg, last_R)
+            else:
+                found = {i: c for i, c in markers.items() if self._finder.side_of[i] == side}
+                obs, reason = solve_pose(found, reliable, self.cubes[side], self.camera, cfg, last_R)
             out[side] = obs
             self.last_reasons[side] = reason
             if obs is not None:
@@ -160,11 +178,25 @@ class WristTracker:
         cfg, frame = self.config, self._frame + 1
         if cfg.half_decode_marker_px <= 0 or (cfg.full_search_every and frame % cfg.full_search_every == 0):
             return 1.0
+        if isinstance(self._finder, StereoMarkerFinder):
+            return 1.0  # the halves are searched at full size (no half-size path for stereo)
         predictions = self._predictions(frame)
         if len(predictions) < len(self.sides):
             return 1.0
         near = all(self._finder.predicted_marker_px(s, p) >= cfg.half_decode_marker_px for s, p in predictions.items())
         return 0.5 if near else 1.0
+
+
+def _size_mismatch(width: int, height: int, scale: float, camera: Camera) -> str:
+    """What is wrong when a frame's size is not the calibration's, and what to check."""
+    w, h = camera.delivered_size
+    if isinstance(camera, StereoCameraModel):
+        return (f"frame is {width}x{height}, the stereo calibration says two {w // 2}x{h} eyes side by side "
+                f"({w}x{h}): the episode's /tracking/calibration(_right) do not describe its frames")
+    hint = (f"; it looks like a side-by-side stereo frame, which needs {T.TRACKING_CALIBRATION_RIGHT} in the episode"
+            if scale == 1.0 and (width, height) == (2 * w, h) else "")
+    return (f"frame is {width}x{height} at scale {scale:g}, the calibration says {w}x{h} "
+            f"(rotation {camera.rotation}){hint}")
 
 
 # ----- per episode --------------------------------------------------------------------------------
@@ -176,7 +208,7 @@ class EpisodeTracker:
     are skipped without being decoded (either None: every frame is tracked).
     """
 
-    def __init__(self, camera: CameraModel, sides: Sequence[str], config: TrackingConfig | None = None,
+    def __init__(self, camera: Camera, sides: Sequence[str], config: TrackingConfig | None = None,
                  rate_hz: float | None = None, frame_hz: float | None = None) -> None:
         self.config = config or TrackingConfig()
         self.sides = tuple(sides)
@@ -191,9 +223,9 @@ class EpisodeTracker:
     def for_reader(cls, reader: EpisodeReader, sides: Sequence[str], config: TrackingConfig | None = None,
                    rate_hz: float | None = None) -> EpisodeTracker:
         """For an episode read through contract: camera model and frame rate from the file
-        (its calibration is read here; the frames are the caller's to `add`, e.g. while it reads the
-        episode's other streams in the same pass)."""
-        return cls(CameraModel.from_reader(reader), sides, config, rate_hz, camera_fps(reader))
+        (its calibration is read here, mono or stereo; the frames are the caller's to `add`, e.g. while
+        it reads the episode's other streams in the same pass)."""
+        return cls(camera_from_reader(reader), sides, config, rate_hz, camera_fps(reader))
 
     def wants(self, t_ns: int) -> bool:
         """Whether the frame captured at t_ns is to be tracked (frames come in time order)."""
@@ -225,6 +257,7 @@ def _spacing_ns(rate_hz: float | None, frame_hz: float | None) -> float:
 def _episode_track(t: np.ndarray, obs: list[Observation | None], why: list[str | None],
                    config: TrackingConfig) -> WristTrack:
     obs = resolve_ambiguity(t, obs, config)
+    n_views = np.array([o.n_views if o is not None else 0 for o in obs], np.int32)
     n = len(obs)
     valid = np.array([o is not None for o in obs], bool)
     p = np.full((n, 3), np.nan)
@@ -243,12 +276,13 @@ def _episode_track(t: np.ndarray, obs: list[Observation | None], why: list[str |
         reasons[JUMP_REJECTED] = int(jumps.sum())
         valid &= ~jumps
         p[jumps], quat[jumps], rms[jumps] = np.nan, np.nan, np.nan
-    return WristTrack(t, valid, p, quat, n_markers, n_faces, rms, dict(reasons))
+        n_views[jumps] = 0
+    return WristTrack(t, valid, p, quat, n_markers, n_faces, rms, dict(reasons), n_views)
 
 
 def track_episode(
     frames: Iterable[tuple[int, bytes]],
-    camera: CameraModel,
+    camera: Camera,
     sides: Sequence[str],
     config: TrackingConfig | None = None,
     rate_hz: float | None = None,

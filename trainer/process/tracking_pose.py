@@ -21,7 +21,11 @@ _OFFSET = np.asarray(WRIST_OFFSET_M, np.float64)
 
 @dataclass(frozen=True, eq=False)
 class Observation:
-    """One frame's wrist pose in the camera's sensor frame: x_cam = R @ x_wrist + p."""
+    """One frame's wrist pose in the camera's sensor frame (a stereo camera: its left eye's):
+    x_cam = R @ x_wrist + p.
+
+    With a stereo camera n_markers and n_faces count over both eyes (a marker seen by both counts
+    twice) and n_views says how many eyes the pose rests on."""
 
     R: np.ndarray  # (3, 3); the cube's orientation (the wrist frame keeps the cube's axes)
     p: np.ndarray  # (3,) metres
@@ -31,6 +35,7 @@ class Observation:
     # A single face's second IPPE solution (R, p, rms), when it fits almost as well: the pose is then
     # ambiguous in that frame alone and track_episode picks by continuity.
     alternative: tuple[np.ndarray, np.ndarray, float] | None = None
+    n_views: int = 1  # eyes whose corners are in the pose (a mono camera: 1)
 
     @property
     def quat(self) -> np.ndarray:

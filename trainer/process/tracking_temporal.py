@@ -2,6 +2,8 @@
 implausible jumps rejected."""
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from trainer.process.tracking_config import TrackingConfig
@@ -44,7 +46,7 @@ def resolve_ambiguity(t_ns: np.ndarray, obs: list[Observation | None],
         if choice[j] == 1:
             o = obs[k]
             R, p, rms = o.alternative
-            out[k] = Observation(R, p, o.n_markers, o.n_faces, rms, (o.R, o.p, o.reprojection_px))
+            out[k] = dataclasses.replace(o, R=R, p=p, reprojection_px=rms, alternative=(o.R, o.p, o.reprojection_px))
     return out
 
 
