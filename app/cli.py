@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 
 from app.config import RigConfig, load_rig_config
-from app.headless import UsageError
+from app.headless import UNATTACHED_GRACE_S, UsageError
 from yamlconfig import ConfigError
 
 REPO_CONFIGS = Path(__file__).resolve().parent.parent / "configs"
@@ -51,6 +51,16 @@ def _speed(text: str) -> float | str:
     return value
 
 
+def _seconds(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number of seconds: {text!r}") from None
+    if not 0 < value <= 3600:
+        raise argparse.ArgumentTypeError(f"must be above 0 and at most 3600 seconds, got {text}")
+    return value
+
+
 def cmd_record(args: argparse.Namespace) -> int:
     from app.headless import run_headless, run_replay
     from devices.replay import ReplayError
@@ -60,12 +70,14 @@ def cmd_record(args: argparse.Namespace) -> int:
     if (args.speed is not None or args.loop) and not args.replay:
         raise UsageError("--speed and --loop go with --replay FILE")
     rig = _rig(args)
+    unattached = args.quit_when_unattached
     try:
         if args.replay:
             speed = None if args.speed == "max" else (args.speed or 1.0)
             return run_replay(rig, args.replay, speed, args.episodes, args.duration,
-                              read_stdin=not args.no_stdin, loop=args.loop)
-        return run_headless(rig, args.episodes, args.duration, read_stdin=not args.no_stdin)
+                              read_stdin=not args.no_stdin, loop=args.loop, quit_when_unattached_s=unattached)
+        return run_headless(rig, args.episodes, args.duration, read_stdin=not args.no_stdin,
+                            quit_when_unattached_s=unattached)
     except (CannotStart, ControlError, ReplayError) as e:
         return _fail(str(e))
 
@@ -231,6 +243,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--speed", type=_speed, help="replay at S times the recorded pace (default 1), or 'max': "
                    "timed episodes on a virtual clock, as fast as possible")
     r.add_argument("--loop", action="store_true", help="replay: play the file again at its end")
+    r.add_argument("--quit-when-unattached", type=_seconds, nargs="?", const=UNATTACHED_GRACE_S, metavar="S",
+                   help=f"end once no window has polled for S seconds (default {UNATTACHED_GRACE_S:g}) while not "
+                   "recording (the recorder `dexwild gui` starts)")
     r.set_defaults(func=cmd_record)
 
     e = sub.add_parser("episodes", help="list, restore or recover episodes")
@@ -243,7 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     e.set_defaults(func=cmd_episodes)
 
     c = sub.add_parser("ctl", help="send a command to a running recorder")
-    c.add_argument("command", help="status | start | stop | toggle | delete_last | restore | set_session | quit")
+    c.add_argument("command", help="status | start | stop | toggle | delete_last | restore | set_session | quit "
+                   "(and the window's: info | gui_poll | key | latest | tracking)")
     c.add_argument("--config", help="rig config (its control socket)")
     c.add_argument("--socket", help="control socket path")
     c.add_argument("--args", help='JSON object of arguments, e.g. \'{"episode_id": "..."}\'')
@@ -290,6 +306,18 @@ def build_parser() -> argparse.ArgumentParser:
     cb = sub.add_parser("calibrate", help="camera intrinsics from a recorded ChArUco board sequence")
     calibrate_arguments(cb)
     cb.set_defaults(func=cmd_calibrate)
+
+    from app.upload import add_arguments as upload_arguments, main as upload_main
+
+    up = sub.add_parser("upload", help="send finished episodes to the ingest server (resumable, verified)")
+    upload_arguments(up)
+    up.set_defaults(func=upload_main)
+
+    from app.serve import add_arguments as serve_arguments, main as serve_main
+
+    sv = sub.add_parser("serve", help="the ingest server: receives episodes from the uploaders (tus)")
+    serve_arguments(sv)
+    sv.set_defaults(func=serve_main)
     return p
 
 

@@ -19,6 +19,7 @@ from devices.config import (
     SimulationConfig,
     TrackingCameraConfig,
 )
+from uploader.config import UploadConfig
 from devices.stereo_calibration import BASELINE_MM, MAX_ROTATION_RAD, StereoCalibrationError, stereo_pair
 
 __all__ = [
@@ -279,6 +280,7 @@ class RigConfig:
     recorder: RecorderTuning = field(default_factory=RecorderTuning)
     simulation: SimulationConfig = field(default_factory=SimulationConfig)
     devices: list[AnyDeviceConfig]  # told apart by `kind` (devices/config.py)
+    upload: UploadConfig | None = None  # the uploader (docs/UPLOAD.md, "Client"); None: not configured
 
     @property
     def sides(self) -> list[str]:
@@ -398,6 +400,10 @@ def load_rig_config(path: str | os.PathLike[str], data_root_override: Path | Non
         config.data_root = from_file(config.data_root)
     socket = config.recorder.control_socket
     config.recorder.control_socket = from_file(socket) if socket else config.data_root / "control.sock"
+    if config.upload is not None:  # its files are named relative to the config file, as data_root
+        up = config.upload
+        up.token_file = from_file(up.token_file)
+        up.ca_file = from_file(up.ca_file) if up.ca_file else None
     for i, d in enumerate(config.devices):
         if isinstance(d, TrackingCameraConfig) and d.stereo is not None and d.stereo.calibration_file:
             _load_stereo_file(path, d, f"devices[{i}].stereo.calibration_file", from_file)

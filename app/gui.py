@@ -1,17 +1,35 @@
-"""`dexwild gui`: the collector's window on an in-process recorder (and its control socket)."""
+"""`dexwild gui`: the collector's window, a client of the recorder process.
+
+The recorder runs in a process of its own (`dexwild record` without --episodes): the one a systemd
+user unit keeps running (docs/INSTALL.md), or, when none answers on the rig's control socket, one
+this command starts, detached, with its output appended to <data_root>/recorder.log; that one ends
+by itself once no window has polled it for a few seconds while no episode is recording. The window
+attaches over the control socket (recorder/remote.py), so a window that crashes or is closed while
+recording leaves the episode recording, and a new window attaches and shows the same state.
+"""
 from __future__ import annotations
 
+import os
 import signal
+import subprocess
 import sys
+import time
+from dataclasses import dataclass
+from datetime import datetime
 from pathlib import Path
 
 from app.config import RigConfig, load_rig_config
-from app.wiring import build_recorder
+from app.headless import rig_palm_rotations
+from recorder.control import ControlError, send_command
+from recorder.disk import DataRootError, check_data_root
+from recorder.messages import CommandRefused
+from recorder.remote import RemoteClient
 from yamlconfig import ConfigError
-from contract import topics
-from devices.config import PalmCameraConfig
-from recorder.control import ControlError, ControlServer
-from recorder.messages import CannotStart
+
+LOG_NAME = "recorder.log"  # in the data root: what a recorder started by a window prints
+SPAWN_WAIT_S = 30.0  # a recorder opens its socket in 1-3 s (imports); a slow mini-PC gets room
+QUIT_WAIT_S = 15.0  # a recorder told to quit stops its devices and closes its files
+_LOG_TAIL_LINES = 6
 
 
 def gui_settings(rig: RigConfig):
@@ -23,7 +41,7 @@ def gui_settings(rig: RigConfig):
         tasks=list(rig.session.tasks),
         trigger_keys=dict(rig.triggers.keys),
         debounce_s=rig.triggers.debounce_ms / 1000.0,
-        palm_rotations={topics.palm_image(d.side, d.role): d.rotation for d in rig.devices if isinstance(d, PalmCameraConfig)},
+        palm_rotations=rig_palm_rotations(rig),
         session_file=rig.data_root / ".gui-session.json",
     )
 
@@ -43,9 +61,132 @@ def config_problem_text(error: ConfigError) -> str:
             "nothing was recorded.")
 
 
+@dataclass
+class SpawnedRecorder:
+    proc: subprocess.Popen
+    log: Path
+    offset: int  # where this recorder's output begins in the log
+
+    def output(self) -> list[str]:
+        """What it has printed so far (its part of the log)."""
+        try:
+            with open(self.log, "rb") as f:
+                f.seek(self.offset)
+                return f.read().decode(errors="replace").splitlines()
+        except OSError:
+            return []
+
+
+def recorder_command(config: Path, data_root: Path | None, replay: str | None, speed: float, loop: bool) -> list[str]:
+    """The recorder process a window starts: `dexwild record` until quit, no stdin, ending by itself
+    once no window polls it while idle."""
+    cmd = [sys.executable, "-m", "app", "record", "--config", str(Path(config).absolute())]
+    if data_root is not None:
+        cmd += ["--data-root", str(Path(data_root).absolute())]
+    if replay:
+        cmd += ["--replay", str(Path(replay).absolute()), "--speed", repr(speed)] + (["--loop"] if loop else [])
+    return cmd + ["--no-stdin", "--quit-when-unattached"]
+
+
+def spawn_recorder(cmd: list[str], log: Path) -> SpawnedRecorder:
+    """Start the recorder detached: its own session (a signal to the window's terminal or process
+    group does not reach it), no stdin, output appended to `log` (unbuffered, so it is there when
+    the window shows why the recorder ended)."""
+    with open(log, "ab") as f:
+        f.write(f"--- {datetime.now().isoformat(timespec='seconds')} started by dexwild gui (pid {os.getpid()}): "
+                f"{' '.join(cmd)}\n".encode())
+        f.flush()
+        offset = f.tell()
+        proc = subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=f, stderr=subprocess.STDOUT,
+                                start_new_session=True, env=os.environ | {"PYTHONUNBUFFERED": "1"})
+    return SpawnedRecorder(proc, log, offset)
+
+
+def wait_for_recorder(client: RemoteClient, spawned: SpawnedRecorder, timeout_s: float = SPAWN_WAIT_S) -> str | None:
+    """Attach to the recorder just started; None once attached, else why not (one line)."""
+    deadline = time.monotonic() + timeout_s
+    while True:
+        try:
+            client.connect()
+            return None
+        except (ControlError, CommandRefused, ValueError):
+            pass
+        if spawned.proc.poll() is not None:
+            try:  # it ended: perhaps because another window's recorder got there first
+                client.connect()
+                return None
+            except (ControlError, CommandRefused, ValueError):
+                return _why_it_ended(spawned)
+        if time.monotonic() > deadline:
+            spawned.proc.terminate()
+            return f"the recorder did not open its control socket {client.path} within {timeout_s:g} s (see {spawned.log})"
+        time.sleep(0.1)
+
+
+def _why_it_ended(spawned: SpawnedRecorder) -> str:
+    lines = [line for line in spawned.output() if line.strip()]
+    errors = [line.removeprefix("dexwild: error: ") for line in lines if line.startswith("dexwild: error: ")]
+    if errors:
+        return errors[-1]
+    tail = " | ".join(lines[-_LOG_TAIL_LINES:]) or "it printed nothing"
+    return f"the recorder ended at start (exit code {spawned.proc.returncode}): {tail} (see {spawned.log})"
+
+
+def _problem_title(text: str) -> tuple[str, str]:
+    if "is using" in text or "already running" in text:
+        return "Already running", "Stop the other recorder first."
+    return "Cannot record here", "Ask whoever set up this computer to fix it."
+
+
+def _start_recorder(rig: RigConfig, config: Path, data_root: Path | None, replay: str | None, speed: float,
+                    loop: bool) -> tuple[SpawnedRecorder | None, str, str]:
+    """Check what a recorder needs, then start one; (spawned, "", "") or (None, title, problem)."""
+    if rig.simulation.pacing == "fast":
+        return None, "Cannot record here", ("simulation.pacing: fast is for timed episodes (`dexwild record --episodes N`); "
+                                            "the window records in real time: set simulation.pacing: realtime")
+    if replay:
+        from app.wiring import load_replay_for
+        from devices.replay import ReplayError
+
+        try:
+            load_replay_for(rig, replay)
+        except ReplayError as e:
+            return None, "Cannot replay", str(e)
+    try:
+        check_data_root(rig.data_root, rig.create_data_root)  # what the recorder checks; the log goes there
+        return spawn_recorder(recorder_command(config, data_root, replay, speed, loop), rig.data_root / LOG_NAME), "", ""
+    except DataRootError as e:
+        return None, "Cannot record here", str(e)
+    except OSError as e:
+        return None, "Cannot record here", f"cannot start the recorder: {e.strerror or e}"
+
+
+def leave_recorder(sock: Path, spawned: SpawnedRecorder | None, config: Path) -> None:
+    """The window closed: an episode recording goes on (said on stderr); an idle recorder this
+    window started is told to quit."""
+    try:
+        st = send_command(sock, "status", 5.0, retry_s=1.0)["status"]
+    except (ControlError, KeyError, TypeError):
+        return  # gone already
+    if st.get("state") == "recording":
+        print(f"dexwild: the recorder goes on recording {st.get('episode_id')}: stop it with the pedal or "
+              f"`dexwild ctl stop --config {config}`" + ("; it quits by itself afterwards" if spawned else ""),
+              file=sys.stderr)
+        return
+    if spawned is None or spawned.proc.poll() is not None:
+        return  # not ours (a service's), or ended already
+    try:
+        send_command(sock, "quit", 5.0, retry_s=1.0)
+        spawned.proc.wait(QUIT_WAIT_S)
+    except (ControlError, subprocess.TimeoutExpired) as e:
+        print(f"dexwild: the recorder (pid {spawned.proc.pid}) did not quit ({e}); see {spawned.log}", file=sys.stderr)
+
+
 def run_gui(config: Path, data_root: Path | None = None, replay: str | None = None, speed: float = 1.0,
             loop: bool = False) -> int:
-    """The window; `replay`: an episode file played as the live devices (devices/replay.py)."""
+    """The window on the rig's recorder, started first if none runs; `replay`: the recorder started
+    plays an episode file as the live devices (devices/replay.py)."""
+    from PySide6.QtCore import QTimer
     from PySide6.QtWidgets import QApplication
 
     from ui.main_window import MainWindow
@@ -56,64 +197,41 @@ def run_gui(config: Path, data_root: Path | None = None, replay: str | None = No
     except ConfigError as e:
         print(f"dexwild: error: {e}", file=sys.stderr)
         return _show_problem(app, "Configuration problem", config_problem_text(e))
-    settings = gui_settings(rig)
-    if replay:
-        from app.wiring import load_replay_for, replay_recorder
-        from devices.replay import ReplayError
-
-        try:
-            episode = load_replay_for(rig, replay)
-            recorder = replay_recorder(rig, episode, speed, loop)
-        except ReplayError as e:
-            print(f"dexwild: error: {e}", file=sys.stderr)
-            return _show_problem(app, "Cannot replay", f"{e}. Nothing was recorded.")
-        settings.palm_rotations = episode.palm_rotations()  # the recording's cameras, not the rig's
-    else:
-        recorder = build_recorder(rig)
-    window = None  # made after the socket is claimed and the recorder started
-
-    def remote_quit() -> None:  # the control socket's `quit`, from its thread to the GUI thread
-        if window is not None:
-            window.remote_quit.emit()
-
-    server = ControlServer(rig.recorder.control_socket, recorder, remote_quit)
+    sock = rig.recorder.control_socket
+    client = RemoteClient(sock, rig.data_root / LOG_NAME)
+    spawned = None
     try:
-        recorder.claim()  # the data root is ours, or a second window changes nothing
-        server.start()  # before any device starts
-        recorder.open()
-    except (ControlError, CannotStart) as e:
-        server.stop()
-        recorder.close()
-        print(f"dexwild: error: {e}", file=sys.stderr)
-        busy = e.busy if isinstance(e, CannotStart) else True  # a live socket: another recorder
-        title = "Already running" if busy else "Cannot record here"
-        advice = "Close the other recorder window first." if busy else "Ask whoever set up this computer to fix it."
-        return _show_problem(app, title, f"{e}. {advice} Nothing was recorded or changed.")
-    window = MainWindow(recorder, settings)
-    keyboard = None
-    if rig.triggers.keyboard:
-        from devices.keyboard import KeyboardTrigger
-
-        keyboard = KeyboardTrigger(window.external_key.emit)  # pynput's thread -> GUI thread
-        keyboard.start()
-    pedal = None
-    if rig.triggers.input_device:
-        from devices.evdev_trigger import EvdevTrigger
-
-        # Its reader thread -> the GUI thread, as for pynput; grabbed, so presses do not also type.
-        pedal = EvdevTrigger(rig.triggers.input_device, window.external_key.emit, keys=rig.triggers.keys)
-        pedal.start()
+        client.connect()  # a recorder runs already (the service's, or one a crashed window left)
+        if replay:
+            print(f"dexwild: a recorder is already running on {sock}: showing it, not the replay", file=sys.stderr)
+    except (ControlError, CommandRefused, ValueError):
+        spawned, title, problem = _start_recorder(rig, config, data_root, replay, speed, loop)
+        if spawned is not None:
+            problem = wait_for_recorder(client, spawned) or ""
+            title, advice = _problem_title(problem)
+        else:
+            advice = "Ask whoever set up this computer to fix it."
+        if problem:
+            print(f"dexwild: error: {problem}", file=sys.stderr)
+            return _show_problem(app, title, f"{problem}. {advice} Nothing was recorded or changed.")
+    window = MainWindow(client, gui_settings(rig), session_from_recorder=spawned is None)
     window.quit_requested.connect(app.quit)
+    watch = QTimer(window)
+    if spawned is not None:
+        def ended() -> None:  # a recorder told to quit (`ctl quit`) takes its window along
+            if spawned.proc.poll() == 0:
+                watch.stop()
+                window.close()
+
+        watch.timeout.connect(ended)
+        watch.start(250)
     signal.signal(signal.SIGINT, lambda *_: app.quit())
     signal.signal(signal.SIGTERM, lambda *_: app.quit())
     window.show()
     try:
         return app.exec()
     finally:
-        if keyboard is not None:
-            keyboard.stop()
-        if pedal is not None:
-            pedal.stop()
+        watch.stop()
         window.close()
-        server.stop()
-        recorder.close()
+        client.close()
+        leave_recorder(sock, spawned, config)

@@ -1,5 +1,10 @@
 """Headless recording: a fixed number of timed episodes, or commands from stdin keys, the control
-socket and (optionally) the keyboard, until quit."""
+socket and (optionally) the keyboard and the pedal, until quit.
+
+Run until quit, this is also the recorder process behind the collector's window (`dexwild gui`
+attaches to it over the control socket, or starts it): the triggers live here, so the pedal works
+with no window, and a window that crashes leaves the episode recording.
+"""
 from __future__ import annotations
 
 import os
@@ -10,22 +15,29 @@ import termios
 import threading
 import time
 import tty
+from pathlib import Path
 from typing import Callable, TextIO
 
 from app.config import RigConfig
+from contract import topics
+from devices.config import PalmCameraConfig
 from contract.manifest import Manifest
 from app.wiring import build_recorder, load_replay_for, replay_recorder, replay_rig, simulate_rig
 from recorder.control import ControlServer, perform
 from recorder.messages import CommandRefused
 from recorder.recorder import Recorder
 from recorder.timed import wait_until_ready
+from recorder.trigger_dispatch import TriggerDispatch
 from recorder.triggers import TriggerMap
+from recorder.window_commands import WindowLink
 
 class UsageError(Exception):
     """The command line asks for something this configuration cannot do."""
 
 
 _CHAR_KEYS = {" ": "space", "\n": "enter", "\r": "enter", "\t": "tab", "\x1b": "esc"}
+UNATTACHED_GRACE_S = 5.0  # --quit-when-unattached: idle this long with no window polling, the process ends
+_IDLE_CHECK_S = 0.25
 
 
 class StdinKeys:
@@ -63,6 +75,29 @@ class StdinKeys:
                 self._on_key(_CHAR_KEYS.get(ch, ch))
 
 
+def where_output_goes() -> str:
+    """Where this process's output can be read, for a window to name when the recorder stops: the
+    journal of the systemd unit running it, or the file its stdout goes to ("" for a terminal)."""
+    if os.environ.get("INVOCATION_ID"):  # set by systemd for the processes of a unit
+        try:
+            cgroup = Path("/proc/self/cgroup").read_text()
+        except OSError:
+            cgroup = ""
+        unit = next((c.strip() for c in reversed(cgroup.split("/")) if c.strip().endswith(".service")), "")
+        if unit:
+            return f"`journalctl {'--user ' if '/user@' in cgroup else ''}-u {unit}`"
+    try:
+        target = os.readlink("/proc/self/fd/1")
+    except OSError:
+        return ""
+    return target if target.startswith("/") and not target.startswith("/dev/") else ""
+
+
+def rig_palm_rotations(rig: RigConfig) -> dict[str, int]:
+    """Palm image topic -> mounting rotation, for the window's previews."""
+    return {topics.palm_image(d.side, d.role): d.rotation for d in rig.devices if isinstance(d, PalmCameraConfig)}
+
+
 def run_headless(
     rig: RigConfig,
     episodes: int | None = None,
@@ -70,27 +105,28 @@ def run_headless(
     read_stdin: bool = True,
     out: Callable[[str], None] = print,
     recorder: Recorder | None = None,
+    quit_when_unattached_s: float | None = None,
+    palm_rotations: dict[str, int] | None = None,
 ) -> int:
     """Record; returns the process exit code (0 ok, 1 a command was refused in timed mode).
-    `recorder`: one already built (a replay's) instead of the rig's devices."""
+    `recorder`: one already built (a replay's) instead of the rig's devices.
+    `quit_when_unattached_s`: (run until quit only) end once no window has polled for this long
+    and no episode is recording: the recorder a window started does not outlive it for ever, yet
+    an episode a crashed window leaves goes on until the pedal (or `ctl stop`) stops it.
+    `palm_rotations`: what the window's previews are told (default: the rig's palm cameras)."""
+    if quit_when_unattached_s is not None and episodes:
+        raise UsageError("--quit-when-unattached goes with a recorder that runs until quit, not with --episodes")
     if recorder is None and rig.simulation.pacing == "fast":
         return run_fast_simulation(rig, episodes, duration_s, out)
     recorder = recorder or build_recorder(rig)
     quit_event = threading.Event()
-
-    def dispatch(action: str) -> None:
-        if action == "quit":
-            quit_event.set()
-            return
-        try:
-            result = perform(recorder, action)
-            out(f"{action}: {result}")
-        except CommandRefused as e:
-            out(f"{action} refused: {e}")
-
-    triggers = TriggerMap(rig.triggers.keys, rig.triggers.debounce_ms / 1000.0, dispatch, recorder.clock.mono_ns)
+    dispatch = TriggerDispatch(lambda action: perform(recorder, action), quit_event.set, out)
+    triggers = TriggerMap(rig.triggers.keys, rig.triggers.debounce_ms / 1000.0, dispatch.dispatch, recorder.clock.mono_ns)
     recorder.claim()  # data root usable and ours, before anything starts
-    server = ControlServer(rig.recorder.control_socket, recorder, quit_event.set)
+    window = WindowLink(on_key=triggers.press, on_poll=dispatch.window_polled,
+                        palm_rotations=rig_palm_rotations(rig) if palm_rotations is None else palm_rotations,
+                        trigger_keys=dict(rig.triggers.keys), output=where_output_goes())
+    server = ControlServer(rig.recorder.control_socket, recorder, quit_event.set, window=window)
     try:
         server.start()  # before any device starts: a clash on the socket path fails here, in one line
         recovered = recorder.open()
@@ -154,8 +190,13 @@ def run_headless(
                     out(f"recording ended: {st.message or 'the episode was stopped from outside this run'}")
                 code = 1
                 break
-        else:
+        elif quit_when_unattached_s is None:
             quit_event.wait()
+        else:
+            while not quit_event.wait(_IDLE_CHECK_S):
+                if dispatch.unattached_for() >= quit_when_unattached_s and recorder.status().state != "recording":
+                    out(f"no window attached for {quit_when_unattached_s:g} s and not recording: quitting")
+                    break
     finally:
         for e in extras:
             e.stop()
@@ -194,7 +235,8 @@ def _run_virtual(record: Callable[[], list[Manifest]], what: str, done: str, epi
 
 
 def run_replay(rig: RigConfig, path: str, speed: float | None, episodes: int | None, duration_s: float,
-               read_stdin: bool = True, loop: bool = False, out: Callable[[str], None] = print) -> int:
+               read_stdin: bool = True, loop: bool = False, out: Callable[[str], None] = print,
+               quit_when_unattached_s: float | None = None) -> int:
     """`dexwild record --replay FILE`: the episode's devices instead of the rig's, at `speed` times
     the recorded pace, or (speed None: `--speed max`) timed episodes on a virtual clock."""
     replay = load_replay_for(rig, path)
@@ -202,7 +244,8 @@ def run_replay(rig: RigConfig, path: str, speed: float | None, episodes: int | N
         out(f"replay: skipped {problem}")
     if speed is not None:
         return run_headless(rig, episodes, duration_s, read_stdin, out,
-                            recorder=replay_recorder(rig, replay, speed, loop))
+                            recorder=replay_recorder(rig, replay, speed, loop),
+                            quit_when_unattached_s=quit_when_unattached_s, palm_rotations=replay.palm_rotations())
     if not episodes:
         raise UsageError("--speed max records timed episodes only: give --episodes N")
     return _run_virtual(lambda: replay_rig(rig, replay, episodes, duration_s, loop), "replay",

@@ -44,6 +44,14 @@ recorder:
   # file_mode: "0640"                 # permissions of episode files and manifests, octal; quote it
                                       # (YAML reads 0640 as 416); the owner needs read and write (6..)
 
+# upload:                             # ship finished episodes to the ingest server (docs/UPLOAD.md)
+#   server_url: https://data.example.org   # uploads go to <server_url>/files/ (tus), checks to /episodes/
+#   token_file: device-token.txt      # this device's bearer token, mode 0600 (relative: to this file)
+#   retention_days: 7                 # a verified episode stays here at least this long...
+#   min_free_gib: 50                  # ...and is removed only while free space is under this
+#   pause_while_recording: true       # no upload while an episode records
+#   # bandwidth_limit_mbps: 20        # megabits per second (default: as fast as the link goes)
+
 devices:
   # Palm cameras: MJPG over USB. Find stable ports with `dexwild devices list` (never /dev/videoN,
   # which changes between boots). Mount rotation is recorded; frames are stored as delivered.

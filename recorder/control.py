@@ -3,7 +3,10 @@ running recorder with the same commands as the clicker.
 
 Request: {"cmd": "start"}  ->  reply: {"ok": true, "result": ..., "status": {...}}
 Commands: status, start, stop, toggle, delete_last, restore (episode_id), set_session (collector,
-location, task), quit.
+location, task), quit; and for a window in another process: info (RecorderInfo), gui_poll
+(status + the trigger actions queued for the window; marks a window attached), key (key: a
+trigger key pressed in the window), latest (topics, since: the newest JPEG per image topic newer
+than `since`, base64) and tracking (the live cube check's state, marker corners included).
 
 The socket is the recorder's remote control, so it must neither be open to other users (it is
 created 0600 whatever the umask) nor be able to slow the recording down: request lines are capped,
@@ -26,6 +29,7 @@ from typing import Any, Callable
 
 from recorder.messages import CommandRefused
 from recorder.recorder import Recorder
+from recorder.window_commands import WINDOW_COMMANDS, WindowLink, window_answer
 
 log = logging.getLogger(__name__)
 MAX_SOCKET_PATH = 107  # sun_path limit on Linux
@@ -82,7 +86,8 @@ def _too_long_reply(max_line: int) -> dict[str, Any]:
 
 
 class ControlServer:
-    """Serves the control socket from its own thread; `on_quit` is called for the quit command.
+    """Serves the control socket from its own thread; `on_quit` is called for the quit command,
+    `window` serves a collector window in another process (recorder/window_commands.py).
 
     At most `max_connections` connections are served at once, each closed after `idle_timeout_s`
     without a request; a request line may hold `max_line` bytes. When every slot is taken, the
@@ -96,6 +101,7 @@ class ControlServer:
         recorder: Recorder,
         on_quit: Callable[[], None],
         *,
+        window: WindowLink | None = None,
         max_connections: int = MAX_CONNECTIONS,
         idle_timeout_s: float = IDLE_TIMEOUT_S,
         max_line: int = MAX_LINE,
@@ -112,6 +118,7 @@ class ControlServer:
             )
         self._recorder = recorder
         self._on_quit = on_quit
+        self._window = window or WindowLink()
         self.max_connections = max_connections
         self.idle_timeout_s = idle_timeout_s
         self.max_line = max_line
@@ -268,7 +275,7 @@ class ControlServer:
                     if len(line) > self.max_line and not line.endswith(b"\n"):
                         conn.sendall(_encode(_too_long_reply(self.max_line)))
                         return
-                    conn.sendall(_encode(_answer(self._recorder, line, self._on_quit)))
+                    conn.sendall(_encode(_answer(self._recorder, line, self._on_quit, self._window)))
         except OSError:
             pass  # idle timeout, or the client went away: nothing to answer
         finally:
@@ -278,7 +285,7 @@ class ControlServer:
             conn.close()
 
 
-def _answer(recorder: Recorder, line: bytes, on_quit: Callable[[], None]) -> dict[str, Any]:
+def _answer(recorder: Recorder, line: bytes, on_quit: Callable[[], None], window: WindowLink) -> dict[str, Any]:
     try:
         req = json.loads(line)
         cmd = str(req.get("cmd", ""))
@@ -290,6 +297,8 @@ def _answer(recorder: Recorder, line: bytes, on_quit: Callable[[], None]) -> dic
         on_quit()
         return {"ok": True, "result": "quitting"}
     try:
+        if cmd in WINDOW_COMMANDS:
+            return window_answer(recorder, window, cmd, req)
         result = perform(recorder, cmd, req)
         return {"ok": True, "result": result, "status": recorder.status().to_dict()}
     except CommandRefused as e:
@@ -317,7 +326,7 @@ def _exchange(path: Path, request: bytes, timeout: float) -> dict[str, Any] | No
             s.sendall(request)
         except (BrokenPipeError, ConnectionResetError):
             pass  # refused as busy before the request went out: the reply is still there to read
-        buf = b""
+        buf = bytearray()  # no cap on the reply: `latest` carries camera frames (a 720p JPEG is ~200 KB)
         while not buf.endswith(b"\n"):
             try:
                 chunk = s.recv(65536)

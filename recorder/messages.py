@@ -5,7 +5,7 @@ Plain data with no threads, so the GUI (ui/) and the socket can import it withou
 """
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, fields
 from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
@@ -120,3 +120,69 @@ class RecorderStatus:
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RecorderStatus:
+        """The inverse of to_dict (after a JSON round trip: lists for tuples, string keys); keys a newer
+        recorder added are ignored. ValueError in one line when the data is not a status."""
+        try:
+            d = _known(cls, data)
+            d["devices"] = [DeviceHealth(**_known(DeviceHealth, h)) for h in d["devices"]]
+            if d.get("last_episode") is not None:
+                d["last_episode"] = EpisodeSummary(**_known(EpisodeSummary, d["last_episode"]))
+            if d.get("tracking") is not None:
+                d["tracking"] = tracking_from_dict(d["tracking"])
+            d["recovered"] = list(d["recovered"])
+            return cls(**d)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"not a recorder status ({type(e).__name__}: {e})") from None
+
+
+def _known(cls: type, data: dict[str, Any]) -> dict[str, Any]:
+    """The entries of `data` that are fields of the dataclass `cls`."""
+    names = {f.name for f in fields(cls)}
+    return {k: v for k, v in dict(data).items() if k in names}
+
+
+def tracking_from_dict(data: dict[str, Any]) -> TrackingState:
+    """TrackingState from its asdict() after JSON: marker tuples and integer marker ids restored."""
+    d = _known(TrackingState, data)
+    d["markers"] = {side: tuple(int(i) for i in ids) for side, ids in d["markers"].items()}
+    for key in ("corners", "corners_right"):  # JSON object keys are strings
+        d[key] = {int(k): [list(map(float, c)) for c in v] for k, v in d.get(key, {}).items()}
+    return TrackingState(**d)
+
+
+@dataclass(frozen=True)
+class RecorderInfo:
+    """What a window needs to lay itself out for a recorder; fixed for the recorder's life (the
+    control socket's `info`)."""
+
+    rig_id: str
+    session: str
+    pid: int
+    data_root: str
+    sides: tuple[str, ...]
+    devices: tuple[str, ...]  # device names, in the recorder's order (the window's tiles)
+    image_topics: tuple[str, ...]  # what `latest` can send
+    has_tracking: bool
+    min_free_gb_to_start: float
+    palm_rotations: dict[str, int] = field(default_factory=dict)  # palm image topic -> mounting rotation
+    trigger_keys: dict[str, str] = field(default_factory=dict)  # key name -> action, as the recorder maps them
+    output: str = ""  # where the recorder's output can be read: its log file, the journal ("" unknown)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> RecorderInfo:
+        try:
+            d = _known(cls, data)
+            for k in ("sides", "devices", "image_topics"):
+                d[k] = tuple(d[k])
+            d["palm_rotations"] = {str(t): int(r) for t, r in d.get("palm_rotations", {}).items()}
+            d["trigger_keys"] = {str(k): str(a) for k, a in d.get("trigger_keys", {}).items()}
+            d["output"] = str(d.get("output", ""))
+            return cls(**d)
+        except (KeyError, TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"not a recorder's info ({type(e).__name__}: {e})") from None

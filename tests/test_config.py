@@ -36,7 +36,7 @@ devices:
 
 TOP_KEYS = (
     "rig, data_root, create_data_root, session, episodes_target_per_location, disk, triggers, recorder, "
-    "simulation, devices"
+    "simulation, devices, upload"
 )
 PALM_KEYS = "name, simulated, fps, latency_ms, kind, side, role, port, resolution, rotation, jpeg_quality, controls"
 KINDS = "palm_camera, glove, tracking_camera, robot"

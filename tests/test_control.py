@@ -2,6 +2,7 @@
 threads. Nobody else may use it, and nothing a client does may stall the recording."""
 from __future__ import annotations
 
+import base64
 import json
 import os
 import re
@@ -12,6 +13,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -22,9 +24,15 @@ from devices.base import Device, Reading, TopicInfo
 from contract.health import DeviceHealth
 from devices.runner import DeviceRunner
 from contract.samples import Skeleton
-from recorder.control import MAX_LINE, ControlError, ControlServer, send_command
+from contract import topics
+from recorder.control import MAX_LINE, ControlError, ControlServer, perform, send_command
+from recorder.messages import RecorderInfo, RecorderStatus, tracking_from_dict
 from recorder.recorder import Recorder
+from recorder.trigger_dispatch import TriggerDispatch
+from recorder.triggers import TriggerMap
+from recorder.window_commands import WindowLink, recorder_info
 from tests.conftest import CONFIGS, official_messages
+from tests.helpers import virtual_recorder
 
 
 def _recorder(tmp_path: Path) -> tuple[Recorder, Path]:
@@ -296,3 +304,131 @@ def test_quiet_clients_cannot_lock_commands_out(tmp_path):
         for s in quiet:
             s.close()
         server.stop()
+
+
+# ---- the commands of a window in another process (recorder/window_commands.py) -----------------
+@pytest.fixture
+def window_served(tmp_path) -> Iterator[tuple[Recorder, Path, TriggerDispatch]]:
+    """An opened recorder (live clock, simulated devices, every one delivering) whose socket serves
+    a window: its trigger keys through the recorder's TriggerMap and dispatch, as `dexwild record` does."""
+    rec, path = _recorder(tmp_path)
+    lines: list[str] = []
+    dispatch = TriggerDispatch(lambda a: perform(rec, a), lambda: None, lines.append)
+    keys = TriggerMap({"page_down": "toggle", "page_up": "delete_last"}, 0.3, dispatch.dispatch, rec.clock.mono_ns)
+    link = WindowLink(on_key=keys.press, on_poll=dispatch.window_polled, palm_rotations={"/right/palm/thumb/image": 180},
+                      trigger_keys={"page_down": "toggle", "page_up": "delete_last"})
+    server = ControlServer(path, rec, lambda: None, window=link)
+    server.start()
+    rec.open()
+    try:
+        assert wait_until_ready(rec, 10.0), f"devices not ready: {rec.status().devices}"
+        yield rec, path, dispatch
+    finally:
+        server.stop()
+        rec.close()
+
+
+def test_latest_sends_whole_camera_frames_newer_than_asked_and_nothing_else(window_served):
+    rec, path, _ = window_served
+    asked = [topics.TRACKING_IMAGE, "/right/palm/thumb/image", "/right/glove/skeleton", "/no/such/topic"]
+    with _connect(path) as s:  # the raw reply: one JSON line, far longer than a request may be
+        s.sendall(json.dumps({"cmd": "latest", "topics": asked}).encode() + b"\n")
+        raw = b""
+        while not raw.endswith(b"\n"):
+            chunk = s.recv(1 << 20)
+            assert chunk
+            raw += chunk
+    assert len(raw) > 2 * MAX_LINE and raw.count(b"\n") == 1
+    reply = send_command(path, "latest", topics=asked)
+    assert reply["ok"] and set(reply["result"]) == {topics.TRACKING_IMAGE, "/right/palm/thumb/image"}
+    frames = {t: cv2.imdecode(np.frombuffer(base64.b64decode(v["jpeg"]), np.uint8), cv2.IMREAD_COLOR)
+              for t, v in reply["result"].items()}
+    assert frames[topics.TRACKING_IMAGE].shape == (720, 1280, 3) and frames["/right/palm/thumb/image"].shape == (240, 320, 3)
+    since = {t: v["log_time_ns"] for t, v in reply["result"].items()}
+    again = send_command(path, "latest", topics=asked, since={**since, "/right/palm/thumb/image": 2**62})
+    assert "/right/palm/thumb/image" not in again["result"], "nothing newer than `since`"
+    deadline = time.monotonic() + 5.0
+    while topics.TRACKING_IMAGE not in again["result"] and time.monotonic() < deadline:
+        again = send_command(path, "latest", topics=asked, since=since)
+    assert again["result"][topics.TRACKING_IMAGE]["log_time_ns"] > since[topics.TRACKING_IMAGE]
+    bad = send_command(path, "latest", topics=asked, since={topics.TRACKING_IMAGE: "yesterday"})
+    assert bad["ok"] is False and bad["error"].startswith("bad arguments for 'latest'")
+
+
+def test_info_and_tracking_describe_the_recorder_to_a_window(window_served):
+    rec, path, _ = window_served
+    info = RecorderInfo.from_dict(send_command(path, "info")["result"])
+    assert info == recorder_info(rec, {"/right/palm/thumb/image": 180}, {"page_down": "toggle", "page_up": "delete_last"})
+    assert info.pid == os.getpid() and info.devices == tuple(d.name for d in rec.devices) and info.has_tracking
+    assert set(info.image_topics) == {topics.TRACKING_IMAGE, "/right/palm/thumb/image", "/right/palm/pinky/image"}
+    deadline = time.monotonic() + 5.0
+    while (state := tracking_from_dict(send_command(path, "tracking")["result"])).frame_age_s is None:
+        assert time.monotonic() < deadline, "the live cube check never analysed a frame"
+        time.sleep(0.05)
+    assert set(state.seen) == {"right"} and all(isinstance(k, int) and len(c) == 4 for k, c in state.corners.items())
+
+
+def test_window_keys_are_debounced_like_the_pedal_and_delete_last_waits_for_the_window(window_served):
+    rec, path, dispatch = window_served
+    assert send_command(path, "key", key="page_up")["result"] == "delete_last"  # no window yet: done at once
+    assert "no episode recorded" in rec.status().message
+    poll = send_command(path, "gui_poll")
+    assert poll["ok"] and poll["pending"] == [] and RecorderStatus.from_dict(poll["status"]).state == "idle"
+    reply = send_command(path, "key", key="page_down")
+    assert reply["result"] == "toggle" and reply["status"]["state"] == "recording", "performed at once"
+    assert send_command(path, "key", key="page_down")["result"] is None, "a bounce"
+    assert send_command(path, "key", key="x")["result"] is None, "not a trigger key"
+    time.sleep(0.5)
+    assert send_command(path, "key", key="page_down")["status"]["state"] == "idle"
+    episode = rec.status().deletable
+    send_command(path, "gui_poll")  # a window is attached now
+    assert send_command(path, "key", key="page_up")["result"] == "delete_last"
+    assert rec.status().deletable == episode, "left for the window, which asks first"
+    assert send_command(path, "gui_poll")["pending"] == ["delete_last"]
+    assert send_command(path, "gui_poll")["pending"] == []
+    assert dispatch.window_attached()
+    assert send_command(path, "key")["error"].startswith("bad arguments for 'key'")
+
+
+def test_a_socket_without_a_window_link_refuses_keys_and_polls_with_nothing_pending(served):
+    _, path = served
+    reply = send_command(path, "key", key="page_down")
+    assert reply["ok"] is False and reply["error"] == "this recorder takes no trigger keys"
+    assert send_command(path, "gui_poll")["pending"] == []
+
+
+def test_a_status_survives_json_both_ways(tmp_path):
+    """RecorderStatus.from_dict inverts to_dict after JSON, nested records included: devices, the
+    last episode with its tracked share, the live cube check with its marker corners."""
+    rig = load_rig_config(CONFIGS / "sim-single.yaml", tmp_path / "data")
+    with virtual_recorder(rig) as rec:
+        assert wait_until_ready(rec)
+        rec.start()
+        rec.clock.sleep(1.0)
+        rec.stop()
+        rec.start()
+        rec.clock.sleep(0.5)
+        st = rec.status()  # virtual time stands still until this thread waits again
+        assert st.last_episode is not None and st.tracking is not None and st.tracking.corners
+        assert st.state == "recording" and st.devices
+        back = RecorderStatus.from_dict(json.loads(json.dumps(st.to_dict())))
+        assert back == st
+        assert isinstance(next(iter(back.tracking.corners)), int) and isinstance(back.tracking.markers["right"], tuple)
+        rec.stop()
+    with pytest.raises(ValueError, match="not a recorder status"):
+        RecorderStatus.from_dict({"state": "idle"})
+    info = recorder_info(rec, {"/right/palm/thumb/image": 180}, {"d": "delete_last"})
+    assert RecorderInfo.from_dict(json.loads(json.dumps(info.to_dict()))) == info
+
+
+def test_a_stereo_cameras_right_eye_markers_survive_the_socket_encoding():
+    """The tracking view draws both eyes' markers; JSON turns the int marker ids into strings."""
+    from dataclasses import asdict
+
+    from recorder.messages import tracking_from_dict
+    from recorder.tracking_monitor import TrackingState
+
+    state = TrackingState({"right": True}, {"right": (3, 5)}, 0.01, {"right": 0.9}, 8.0,
+                          corners={3: [[1.0, 2.0]] * 4}, corners_right={5: [[1290.5, 2.0]] * 4})
+    back = tracking_from_dict(json.loads(json.dumps(asdict(state))))
+    assert back == state

@@ -37,7 +37,7 @@ def _redraw(qtbot, window: MainWindow) -> None:
 
 def _run_for(qtbot, window: MainWindow, seconds: float, step: float = STEP_S) -> None:
     """Let exactly `seconds` of virtual time pass, redrawing the window after every step."""
-    clock = window.recorder.clock
+    clock = window.client.recorder.clock
     end = clock.mono_ns() + round(seconds * 1e9)
     while clock.mono_ns() < end:
         clock.wait_until(min(clock.mono_ns() + round(step * 1e9), end))
@@ -48,7 +48,7 @@ def _run_until(qtbot, window: MainWindow, predicate: Callable[[], bool], timeout
                step: float = STEP_S) -> float:
     """Step virtual time (redrawing after each step) until `predicate()`; returns the virtual
     seconds it took. Fails if it is not true within `timeout_s` virtual seconds."""
-    clock = window.recorder.clock
+    clock = window.client.recorder.clock
     start = clock.mono_ns()
     end = start + round(timeout_s * 1e9)
     while not predicate():
@@ -113,7 +113,7 @@ def gui(qtbot, tmp_path):
 
 
 def _recording(window) -> bool:
-    return window.recorder.status().state == "recording"
+    return window.client.recorder.status().state == "recording"
 
 
 def test_start_stop_by_button_and_by_clicker_key(qtbot, gui):
@@ -124,7 +124,7 @@ def test_start_stop_by_button_and_by_clicker_key(qtbot, gui):
     qtbot.mouseClick(gui.start_stop, Qt.LeftButton)
     _commands_done(qtbot, gui)
     assert gui.indicator.recording is False and gui.start_stop.text() == "START"
-    last = gui.recorder.status().last_episode
+    last = gui.client.recorder.status().last_episode
     assert last is not None and f"Last: {last.episode_id}" in gui.last_label.text()
     assert gui.counter.text().startswith("1 / 100 at Cafeteria")
     # The clicker: Page Down toggles (a bounce within the debounce time is ignored).
@@ -137,7 +137,7 @@ def test_start_stop_by_button_and_by_clicker_key(qtbot, gui):
     qtbot.keyClick(gui, Qt.Key_PageDown)
     _commands_done(qtbot, gui)
     assert not _recording(gui) and gui.indicator.recording is False
-    assert gui.recorder.status().count_at_location == 2
+    assert gui.client.recorder.status().count_at_location == 2
 
 
 def _record_one(qtbot, gui) -> str:
@@ -146,7 +146,7 @@ def _record_one(qtbot, gui) -> str:
     _run_for(qtbot, gui, 0.3)
     gui.runner.run("stop")
     _commands_done(qtbot, gui)
-    episode_id = gui.recorder.status().deletable
+    episode_id = gui.client.recorder.status().deletable
     assert episode_id is not None
     return episode_id
 
@@ -159,22 +159,22 @@ def test_delete_last_asks_first_and_undo_restores(qtbot, gui):
     assert box is not None and episode_id in box.text()
     qtbot.mouseClick(box.button(QMessageBox.Cancel), Qt.LeftButton)
     _commands_done(qtbot, gui)  # a delete issued by Cancel would have finished before this
-    assert gui.recorder.status().count_at_location == 1 and not gui.deleted and gui.confirm_box is None
+    assert gui.client.recorder.status().count_at_location == 1 and not gui.deleted and gui.confirm_box is None
     qtbot.mouseClick(gui.delete_button, Qt.LeftButton)
     qtbot.mouseClick(gui.confirm_box.button(QMessageBox.Yes), Qt.LeftButton)
     _commands_done(qtbot, gui)
     assert gui.deleted == [episode_id]
-    assert gui.recorder.status().count_at_location == 0
-    assert (gui.recorder.store.root / "trash" / gui.recorder.session / f"{episode_id}.mcap").exists()
+    assert gui.client.recorder.status().count_at_location == 0
+    assert (gui.client.recorder.store.root / "trash" / gui.client.recorder.session / f"{episode_id}.mcap").exists()
     assert gui.undo_button.isEnabled()
     qtbot.mouseClick(gui.undo_button, Qt.LeftButton)
     _commands_done(qtbot, gui)
     assert not gui.deleted
-    assert gui.recorder.status().count_at_location == 1
+    assert gui.client.recorder.status().count_at_location == 1
 
 
 def test_unplugged_device_turns_its_tile_red_and_back(qtbot, gui):
-    glove = next(d for d in gui.recorder.devices if d.name == "right_glove")
+    glove = next(d for d in gui.client.recorder.devices if d.name == "right_glove")
     tile = gui.tiles.tiles["right_glove"]
     glove.unplug()
     _run_until(qtbot, gui, lambda: tile.state == "disconnected", 1.0, "the glove's tile red within 1 s of unplug")
@@ -189,7 +189,7 @@ def test_unplugged_device_turns_its_tile_red_and_back(qtbot, gui):
 
 
 def test_tracking_indicator_follows_occlusion_and_warns_under_75_percent(qtbot, gui):
-    cam = next(d for d in gui.recorder.devices if d.name == "tracking")
+    cam = next(d for d in gui.client.recorder.devices if d.name == "tracking")
     cam.occlude("right", False)
     _run_until(qtbot, gui, lambda: gui.tracking.seen["right"] is True, 2.0, "the right cube tracked")
     assert gui.tracking.labels["right"].text() == "Right cube: TRACKED"
@@ -207,7 +207,7 @@ def test_tracking_indicator_follows_occlusion_and_warns_under_75_percent(qtbot, 
 
 
 def test_disk_low_banner_and_refused_start(qtbot, gui):
-    gui.recorder.settings.min_free_gb_to_start = gui.recorder.store.free_gb() + 1000
+    gui.client.recorder.settings.min_free_gb_to_start = gui.client.recorder.store.free_gb() + 1000
     qtbot.mouseClick(gui.start_stop, Qt.LeftButton)
     _run_until(qtbot, gui, lambda: gui.command_error.startswith("disk low"), 1.0, "the start refused, with the reason")
     assert any("disk is almost full" in t for t in gui.banners.texts)
@@ -223,7 +223,7 @@ def test_previews_tracking_view_upload_panel_and_session_memory(qtbot, gui, tmp_
     assert gui.upload_label.text() == "Upload: uploader not configured"
     gui.location.setCurrentText("Lab")
     _commands_done(qtbot, gui)
-    assert gui.recorder.status().location == "Lab"
+    assert gui.client.recorder.status().location == "Lab"
     assert gui.counter.text() == "0 / 100 at Lab"
     assert json.loads(gui.settings.session_file.read_text())["location"] == "Lab"
     # Touch-sized controls on an 800x480 screen.
@@ -233,8 +233,8 @@ def test_previews_tracking_view_upload_panel_and_session_memory(qtbot, gui, tmp_
 
 def test_the_gui_stays_responsive_while_a_device_hangs(qtbot, gui):
     """A device whose read() blocks forever: its tile goes stale, the window keeps redrawing."""
-    clock = gui.recorder.clock
-    palm = next(d for d in gui.recorder.devices if d.name == "right_palm_pinky")
+    clock = gui.client.recorder.clock
+    palm = next(d for d in gui.client.recorder.devices if d.name == "right_palm_pinky")
     release = clock.event()  # a wait on the clock that never ends (until released): time goes on
     original = palm.sample
     palm.sample = lambda t: (clock.wait(release, None), original(t))[1]  # the simulated camera hangs

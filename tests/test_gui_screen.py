@@ -1,6 +1,6 @@
-"""The real `dexwild gui` process on Xvfb (Qt's xcb platform), driven through its control socket,
-photographed with ImageMagick's `import` while recording. Set DEXWILD_UPDATE_DOCS=1 to keep the
-picture as docs/gui.png."""
+"""The real `dexwild gui` process on Xvfb (Qt's xcb platform), with the recorder process it starts,
+driven through the recorder's control socket and photographed with ImageMagick's `import` while
+recording. Set DEXWILD_UPDATE_DOCS=1 to keep the picture as docs/gui.png."""
 from __future__ import annotations
 
 import os
@@ -62,14 +62,20 @@ def test_screenshot_of_the_main_window_while_recording(tmp_path):
             assert time.monotonic() < deadline, f"recording indicator not visible within 20 s ({red:.3%} red pixels)"
             time.sleep(0.1)
         assert send_command(sock, "stop")["ok"]
-        assert send_command(sock, "quit")["ok"]
+        assert send_command(sock, "quit")["ok"]  # the recorder quits, and the window it started with it
         assert proc.wait(20) == 0
     finally:
         proc.kill()
+        try:  # the recorder outlives its window: a test that failed while recording must end it too
+            send_command(sock, "quit", 5.0, retry_s=1.0)
+        except ControlError:
+            pass
         xvfb.terminate()
         xvfb.wait(5)
     assert img.shape[:2] == (480, 800)
     assert img.std() > 20  # a drawn window, not an empty screen
     assert len(list(data.glob("*/*.mcap"))) == 1
+    assert (data / "recorder.log").read_text().count("started by dexwild gui") == 1
+    assert not sock.exists(), "the recorder it started ended"
     if os.environ.get("DEXWILD_UPDATE_DOCS") == "1":
         shutil.copy(shot, REPO / "docs" / "gui.png")

@@ -5,15 +5,20 @@ recorder's data folder. Every file is verified against its manifest's sha256 bef
 """
 from __future__ import annotations
 
+import dataclasses
+import errno
 import os
 import shutil
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from contract.manifest import Manifest, ManifestError, manifest_path, read_manifest, sha256_file, write_manifest
+from contract.manifest import (Manifest, ManifestError, fsync_dir, manifest_path, read_manifest, sha256_file,
+                               write_manifest)
 from contract.names import UnsafeName, folder_name, inside
 
 RAW = "raw"
+DELETED = "deleted"  # episodes their device deleted after upload: out of processing, never destroyed
 
 
 class StoreError(RuntimeError):
@@ -63,8 +68,14 @@ class RawStore:
         self.problems = problems
         return sorted(out, key=lambda e: (e.manifest.start_unix_ns, e.episode_id))
 
-    def add(self, episode_file: Path, manifest: Manifest) -> tuple[Path, bool]:
-        """Copy one episode in, verified; returns (stored path, newly added). Never overwrites."""
+    def add(self, episode_file: Path, manifest: Manifest, *, move: bool = False,
+            known_sha256: str | None = None) -> tuple[Path, bool]:
+        """Copy one episode in, verified; returns (stored path, newly added). Never overwrites.
+
+        `move`: rename the file in instead of copying it (the ingest server's uploads live in the same
+        store, so an episode is not written twice). `known_sha256`, with `move` only: the sha256 that
+        the caller computed over exactly these bytes as it wrote them; it replaces reading the file
+        back, which right after writing would only re-read the page cache."""
         try:
             dest_dir = self.episode_dir(manifest)
             dest = inside(dest_dir, manifest.file)
@@ -76,8 +87,17 @@ class RawStore:
             raise StoreError(f"{dest} exists with other contents; not overwriting it")
         dest_dir.mkdir(parents=True, exist_ok=True)
         tmp = dest.with_name(dest.name + ".importing")
-        shutil.copyfile(episode_file, tmp)
-        got = sha256_file(tmp)
+        moved = False
+        if move:
+            try:
+                os.replace(episode_file, tmp)
+                moved = True
+            except OSError as e:
+                if e.errno != errno.EXDEV:  # another file system: copy as store import does
+                    raise
+        if not moved:
+            shutil.copyfile(episode_file, tmp)
+        got = known_sha256 if moved and known_sha256 else sha256_file(tmp)
         if got != manifest.sha256:
             tmp.unlink()
             raise StoreError(f"{episode_file.name}: sha256 {got[:12]} does not match its manifest ({manifest.sha256[:12]})")
@@ -86,6 +106,25 @@ class RawStore:
         os.replace(tmp, dest)
         write_manifest(manifest_path(dest), manifest)
         return dest, True
+
+    def remove_to_deleted(self, episode_file: Path, manifest: Manifest) -> Path:
+        """Move a stored episode (file and manifest) out of raw/ into `<store>/deleted/<same folders>`,
+        where the next processing run no longer sees it; nothing is destroyed. Returns the new path."""
+        raw, real = os.path.realpath(self.root / RAW), os.path.realpath(episode_file)
+        if not real.startswith(raw + os.sep):
+            raise StoreError(f"{episode_file} is not in the raw store {self.root / RAW}")
+        dest_dir = self.root / DELETED / Path(real).parent.relative_to(raw)
+        dest_dir.mkdir(parents=True, exist_ok=True)
+        dest = dest_dir / episode_file.name
+        if dest.exists():  # deleted before, uploaded again, deleted again: keep both
+            dest = dest_dir / f"{episode_file.stem}.{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}.mcap"
+        # The manifest first, so the moved file always has its own beside it.
+        write_manifest(manifest_path(dest), dataclasses.replace(manifest, file=dest.name))
+        os.replace(episode_file, dest)
+        manifest_path(episode_file).unlink(missing_ok=True)
+        fsync_dir(dest_dir)
+        fsync_dir(episode_file.parent)
+        return dest
 
     def import_recorder_data(self, data_root: Path) -> ImportReport:
         """Every finished, not deleted episode of a recorder's data folder (trash and quarantine skipped)."""

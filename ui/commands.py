@@ -1,7 +1,8 @@
 """Runs recorder commands off the GUI thread and reports back through a Qt signal.
 
-Starting or stopping an episode waits for the recorder's writer thread (file creation, fsync); the
-GUI thread must never wait for disk, so every command goes through one worker thread, in order.
+Starting or stopping an episode waits for the recorder's writer thread (file creation, fsync), and
+a recorder in another process is a socket away; the GUI thread must never wait for either, so
+every command goes through one worker thread, in order.
 """
 from __future__ import annotations
 
@@ -10,29 +11,29 @@ from typing import Any, Callable
 
 from PySide6.QtCore import QObject, Signal
 
-from recorder.control import perform
+from recorder.client import RecorderClient
 from recorder.messages import CommandRefused
-from recorder.recorder import Recorder
 
 
 class CommandRunner(QObject):
     # action, ok, result text or refusal reason (delivered on the GUI thread: queued connection)
     done = Signal(str, bool, str)
 
-    def __init__(self, recorder: Recorder, parent: QObject | None = None) -> None:
+    def __init__(self, client: RecorderClient, parent: QObject | None = None) -> None:
         super().__init__(parent)
-        self._recorder = recorder
+        self._client = client
         self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gui-commands")
 
     def run(self, action: str, args: dict[str, Any] | None = None) -> None:
-        self._pool.submit(self._work, action, args or {})
+        self._pool.submit(self._call, action, lambda: self._client.perform(action, args or {}))
+
+    def press(self, key: str) -> None:
+        """A trigger key pressed in the window: debounced and dispatched by the recorder, like the pedal."""
+        self._pool.submit(self._call, "key", lambda: self._client.press(key))
 
     def call(self, label: str, fn: Callable[[], Any]) -> None:
         """Run any blocking call (e.g. saving the session choice) on the worker."""
         self._pool.submit(self._call, label, fn)
-
-    def _work(self, action: str, args: dict[str, Any]) -> None:
-        self._call(action, lambda: perform(self._recorder, action, args))
 
     def _call(self, label: str, fn: Callable[[], Any]) -> None:
         try:

@@ -1,7 +1,10 @@
 """The collector's window: session, sensors, tracking, recording, delete/undo, previews, upload.
 
-Everything shown comes from `Recorder.status()` snapshots, redrawn by a 10 Hz timer; every command
-goes through CommandRunner, so the GUI thread does no device or disk I/O and never waits for either.
+The window is a client of a recorder (recorder/client.py): in the field one in its own process,
+reached over its control socket, so closing or crashing the window leaves a recording going.
+Everything shown comes from status snapshots, redrawn by a 10 Hz timer; every command and key goes
+through CommandRunner and frames through PreviewWorker, so the GUI thread does no device, disk or
+socket I/O and never waits for any.
 """
 from __future__ import annotations
 
@@ -26,10 +29,10 @@ from PySide6.QtWidgets import (
 )
 
 from contract import topics
+from recorder.client import LocalClient, RecorderClient
 from recorder.disk import free_text
 from recorder.messages import RecorderStatus
 from recorder.recorder import Recorder
-from recorder.triggers import TriggerMap
 from ui import style
 from ui.commands import CommandRunner
 from ui.previews import PreviewWorker
@@ -77,31 +80,37 @@ class TrackingViewDialog(QDialog):
 
 class MainWindow(QMainWindow):
     quit_requested = Signal()
-    # Keys heard by a listener on another thread (pynput) and quit from the control socket: emitted
-    # there, delivered on the GUI thread (queued connection).
-    external_key = Signal(str)
-    remote_quit = Signal()
 
-    def __init__(self, recorder: Recorder, settings: GuiSettings) -> None:
+    def __init__(self, client: RecorderClient | Recorder, settings: GuiSettings, *,
+                 session_from_recorder: bool = False) -> None:
+        """`client`: the recorder to show (a Recorder in this process is wrapped in a LocalClient).
+        `session_from_recorder`: the combos show the recorder's collector, location and task (a
+        window attaching to a recorder that runs already) instead of the last choice remembered."""
         super().__init__()
-        self.recorder = recorder
+        if isinstance(client, Recorder):
+            client = LocalClient(client, settings.trigger_keys, settings.debounce_s, settings.palm_rotations)
+        self.client = client
         self.settings = settings
-        self.runner = CommandRunner(recorder, self)
+        info = client.info
+        self.trigger_keys = dict(info.trigger_keys or settings.trigger_keys)  # the recorder maps them
+        self.palm_rotations = dict(info.palm_rotations or settings.palm_rotations)
+        self.runner = CommandRunner(client, self)
         self.runner.done.connect(self._command_done)
-        self.triggers = TriggerMap(settings.trigger_keys, settings.debounce_s, self._trigger, recorder.clock.mono_ns)
-        self.external_key.connect(self.triggers.press)
-        self.remote_quit.connect(self.close)
-        self.previews = PreviewWorker(recorder, settings.palm_rotations)
+        self.previews = PreviewWorker(client, self.palm_rotations)
         self.deleted: list[str] = []  # episodes this window moved to the trash, newest last (undo)
         self.command_error = ""
         self.confirm_box: QMessageBox | None = None
         self.tracking_view: TrackingViewDialog | None = None
         self.last_status: RecorderStatus | None = None
-        self.setWindowTitle(f"DexWild recorder: {recorder.settings.rig_id}")
+        self.setWindowTitle(f"DexWild recorder: {info.rig_id}")
         self.setStyleSheet(style.SHEET)
         self.resize(800, 480)
         self._build()
-        self._apply_last_session()
+        self._attached = client.attach_count()
+        if session_from_recorder:
+            self._take_recorder_session(client.status())
+        else:
+            self._apply_last_session()
         self.timer = QTimer(self)
         self.timer.timeout.connect(self.refresh)
         self.timer.start(REFRESH_MS)
@@ -161,10 +170,10 @@ class MainWindow(QMainWindow):
         self.last_label.setWordWrap(True)
         left.addWidget(self.last_label)
         self.palm_views: dict[str, ImageView] = {}
-        if s.palm_rotations:
+        if self.palm_rotations:
             previews = QGridLayout()  # two per row: one hand's thumb and pinky cameras side by side
-            small = len(s.palm_rotations) > 2
-            for i, topic in enumerate(s.palm_rotations):
+            small = len(self.palm_rotations) > 2
+            for i, topic in enumerate(self.palm_rotations):
                 self.palm_views[topic] = ImageView(80, 60) if small else ImageView(128, 96)
                 previews.addWidget(self.palm_views[topic], i // 2, i % 2)
             previews.setColumnStretch(2, 1)
@@ -176,12 +185,13 @@ class MainWindow(QMainWindow):
         body.addLayout(left, 5)
 
         right = QVBoxLayout()
-        names = [r.device.name for r in self.recorder.runners]
+        info = self.client.info
+        names = list(info.devices)
         self.tiles = DeviceTiles(names, columns=2 if len(names) <= 4 else 4)
         sensors = QGroupBox("Sensors")
         QVBoxLayout(sensors).addWidget(self.tiles)
         right.addWidget(sensors)
-        self.tracking = TrackingPanel(list(self.recorder.settings.sides)) if self.recorder.tracking else None
+        self.tracking = TrackingPanel(list(info.sides)) if info.has_tracking else None
         if self.tracking is not None:
             box = QGroupBox("Wrist tracking")
             lay = QVBoxLayout(box)
@@ -203,33 +213,43 @@ class MainWindow(QMainWindow):
                 combo.blockSignals(False)
         self._session_changed()
 
+    def _take_recorder_session(self, st: RecorderStatus) -> None:
+        """Show the recorder's collector, location and task (added to a list that lacks them)."""
+        for combo, value in ((self.collector, st.collector), (self.location, st.location), (self.task, st.task)):
+            combo.blockSignals(True)
+            if value not in [combo.itemText(i) for i in range(combo.count())]:
+                combo.addItem(value)
+            combo.setCurrentText(value)
+            combo.blockSignals(False)
+
     # ---- commands ----------------------------------------------------------------------------
-    def _trigger(self, action: str) -> None:
+    def _window_action(self, action: str) -> None:
+        """A trigger action the recorder left for the window (see recorder/trigger_dispatch.py)."""
         if action == "quit":
             self.close()
         elif action == "delete_last":
             self.ask_delete_last()
-        else:
-            self.runner.run(action)
 
     def keyPressEvent(self, event: QKeyEvent) -> None:
         name = _QT_KEYS.get(event.key()) or (event.text().lower() if event.text().isprintable() and event.text() else None)
-        if name is None or self.triggers.press(name) is None:
+        if name is None or name not in self.trigger_keys:
             super().keyPressEvent(event)
+            return
+        self.runner.press(name)  # the recorder debounces it with the pedal's presses
 
     def _session_changed(self, *_: object) -> None:
         choice = {"collector": self.collector.currentText(), "location": self.location.currentText(), "task": self.task.currentText()}
         path = self.settings.session_file
 
         def apply() -> None:
-            self.recorder.set_session(choice["collector"], choice["location"], choice["task"])
+            self.client.perform("set_session", choice)
             if path is not None:
                 path.write_text(json.dumps(choice))
 
         self.runner.call("session", apply)
 
     def ask_delete_last(self) -> None:
-        st = self.recorder.status()
+        st = self.client.status()
         if st.deletable is None:
             self.command_error = "Nothing to delete: no episode recorded in this session (or recording now)."
             return
@@ -245,7 +265,7 @@ class MainWindow(QMainWindow):
 
     def _delete_answered(self, result: int, episode_id: str) -> None:
         self.confirm_box = None
-        if result == QMessageBox.Yes and self.recorder.status().deletable == episode_id:
+        if result == QMessageBox.Yes and self.client.status().deletable == episode_id:
             self.runner.run("delete_last")
 
     def undo_delete(self) -> None:
@@ -263,7 +283,9 @@ class MainWindow(QMainWindow):
         self.previews.tracking_enabled = False
 
     def _command_done(self, action: str, ok: bool, text: str) -> None:
-        if ok:
+        if ok and action == "key" and not text:
+            pass  # a key the recorder debounced: nothing happened, nothing to clear
+        elif ok:
             self.command_error = ""
             if action == "delete_last":
                 self.deleted.append(text)
@@ -275,10 +297,19 @@ class MainWindow(QMainWindow):
 
     # ---- redraw ------------------------------------------------------------------------------
     def refresh(self) -> None:
-        st = self.recorder.status()
+        st = self.client.status()
         self.last_status = st
-        recording = st.state == "recording"
+        gone = self.client.problem()
+        if self.client.attach_count() != self._attached:  # a recorder (re)attached: show its state
+            self._attached = self.client.attach_count()
+            self._take_recorder_session(st)
+            self.command_error = ""  # what failed while it was away
+        for action in self.client.take_pending():
+            self._window_action(action)
+        recording = st.state == "recording" and not gone
         self.indicator.show_state(recording, st.elapsed_s)
+        if gone:
+            self.indicator.setText("NO RECORDER")
         self.start_stop.setText("STOP" if recording else "START")
         self.start_stop.setStyleSheet(f"background: {style.LOST if recording else style.OK};")
         for combo in (self.collector, self.location, self.task):
@@ -298,7 +329,7 @@ class MainWindow(QMainWindow):
             self.tracking.update_state(st.tracking, recording)
         self._show_previews()
         self._show_upload()
-        self.banners.set_banners(self._banner_items(st))
+        self.banners.set_banners(self._banner_items(st, gone))
 
     def _show_previews(self) -> None:
         images = self.previews.images
@@ -317,9 +348,11 @@ class MainWindow(QMainWindow):
         self.upload_label.setText(f"Upload: {s.queued} queued, {s.uploading} uploading, {s.done} done"
                                   + (f"\nLast error: {s.last_error}" if s.last_error else ""))
 
-    def _banner_items(self, st: RecorderStatus) -> list[tuple[str, str]]:
+    def _banner_items(self, st: RecorderStatus, gone: str = "") -> list[tuple[str, str]]:
+        if gone:  # alone: everything else shown is the recorder's state when it was last seen
+            return [(style.LOST, f"{gone[0].upper()}{gone[1:]}.")]
         items: list[tuple[str, str]] = []
-        need = self.recorder.settings.min_free_gb_to_start
+        need = self.client.info.min_free_gb_to_start
         if st.message.startswith("disk low") or st.free_gb < need:
             items.append((style.LOST, f"The disk is almost full ({free_text(st.free_gb)}). Recording cannot go on: "
                                       "upload or copy the episodes off this computer, then start again."))
@@ -340,5 +373,6 @@ class MainWindow(QMainWindow):
         self.timer.stop()
         self.previews.stop()
         self.runner.shutdown()
+        self.client.close()
         self.quit_requested.emit()
         super().closeEvent(event)

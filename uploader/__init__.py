@@ -1,1 +1,1 @@
-"""Device-side durable upload queue and resumable client (to come)."""
+"""Device-side durable upload queue and resumable, verified tus client (docs/UPLOAD.md)."""
