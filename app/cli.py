@@ -198,14 +198,34 @@ def load_process_config(path: Path | None):
 
 
 def cmd_process(args: argparse.Namespace) -> int:
+    from trainer.ingest.watch import ProcessingBusy, StoreLock, Watcher, WatchConfig
+
+    store = Path(args.store)
+    if args.interval is not None and not args.watch:
+        raise UsageError("--interval goes with --watch")
+    if args.watch and not store.is_dir():
+        raise UsageError(f"{store}: no such store folder; give the store of `dexwild serve` (its `store:`)")
+    if not args.watch and not (store / "raw").is_dir():
+        raise UsageError(f"{store}: not a store (no raw/ folder); fill it with `dexwild store import`")
+    config = load_process_config(Path(args.config) if args.config else None)
+    if args.watch:
+        watch = WatchConfig(interval_s=args.interval or 5.0, workers=args.workers, ray_address=args.ray_address)
+        try:
+            return Watcher(store, config, watch).run()
+        except ProcessingBusy as e:
+            return _fail(str(e), 1)
     from app.report import process_summary
     from trainer.process.runner import process_store
 
-    store = Path(args.store)
-    if not (store / "raw").is_dir():
-        raise UsageError(f"{store}: not a store (no raw/ folder); fill it with `dexwild store import`")
-    config = load_process_config(Path(args.config) if args.config else None)
-    summary = process_store(store, config, workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress)
+    lock = StoreLock(store, "dexwild process")  # a watcher on the same store would write the same files
+    try:
+        lock.acquire()
+    except ProcessingBusy as e:
+        return _fail(str(e), 1)
+    try:
+        summary = process_store(store, config, workers=args.workers, ray_address=args.ray_address, progress=not args.no_progress)
+    finally:
+        lock.release()
     print(process_summary(summary))
     return 0
 
@@ -259,7 +279,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("ctl", help="send a command to a running recorder")
     c.add_argument("command", help="status | start | stop | toggle | delete_last | restore | set_session | quit "
-                   "(and the window's: info | gui_poll | key | latest | tracking)")
+                   "(and the window's: info | gui_poll | key | latest | tracking | upload_retry)")
     c.add_argument("--config", help="rig config (its control socket)")
     c.add_argument("--socket", help="control socket path")
     c.add_argument("--args", help='JSON object of arguments, e.g. \'{"episode_id": "..."}\'')
@@ -278,6 +298,10 @@ def build_parser() -> argparse.ArgumentParser:
                     help="local Ray workers (default: one per core; 0: no Ray, one episode after another)")
     pr.add_argument("--ray-address", help="an existing Ray cluster, e.g. ray://head:10001")
     pr.add_argument("--no-progress", action="store_true")
+    pr.add_argument("--watch", action="store_true", help="keep running: take the ingest server's queued jobs, one "
+                    "processing run per batch (docs/UPLOAD.md, 'From upload to dataset')")
+    pr.add_argument("--interval", type=_seconds, metavar="S", help="--watch: seconds between looks at the job table "
+                    "(default 5; also the least time between two runs)")
     pr.set_defaults(func=cmd_process)
 
     g = sub.add_parser("gui", help="the collector's window (needs the [gui] extra)")

@@ -3,7 +3,8 @@ socket and (optionally) the keyboard and the pedal, until quit.
 
 Run until quit, this is also the recorder process behind the collector's window (`dexwild gui`
 attaches to it over the control socket, or starts it): the triggers live here, so the pedal works
-with no window, and a window that crashes leaves the episode recording.
+with no window, and a window that crashes leaves the episode recording. With an `upload:` section
+in the rig config the uploader runs here too (app/recorder_upload.py), and the window shows it.
 """
 from __future__ import annotations
 
@@ -123,9 +124,15 @@ def run_headless(
     dispatch = TriggerDispatch(lambda action: perform(recorder, action), quit_event.set, out)
     triggers = TriggerMap(rig.triggers.keys, rig.triggers.debounce_ms / 1000.0, dispatch.dispatch, recorder.clock.mono_ns)
     recorder.claim()  # data root usable and ours, before anything starts
+    uploads = None
+    if rig.upload is not None:
+        from app.recorder_upload import RecorderUploader  # only rigs that upload import the uploader
+
+        uploads = RecorderUploader(recorder.settings.data_root, rig.upload, recorder.status, out)
     window = WindowLink(on_key=triggers.press, on_poll=dispatch.window_polled,
                         palm_rotations=rig_palm_rotations(rig) if palm_rotations is None else palm_rotations,
-                        trigger_keys=dict(rig.triggers.keys), output=where_output_goes())
+                        trigger_keys=dict(rig.triggers.keys), output=where_output_goes(),
+                        upload=uploads.view if uploads else None, on_upload_retry=uploads.retry_now if uploads else None)
     server = ControlServer(rig.recorder.control_socket, recorder, quit_event.set, window=window)
     try:
         server.start()  # before any device starts: a clash on the socket path fails here, in one line
@@ -142,6 +149,8 @@ def run_headless(
     extras: list = []
     code = 0
     try:
+        if uploads is not None:
+            uploads.start()  # after open: the data root exists and the recorder holds it
         if threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: quit_event.set())
@@ -203,6 +212,8 @@ def run_headless(
         if recorder.status().state == "recording":
             s = recorder.stop()
             out(f"stopped {s.episode_id}: {s.duration_s:.2f} s, {s.drops} drops")
+        if uploads is not None:
+            uploads.stop()  # the request under way ends; the next start resumes it
         server.stop()
         recorder.close()
     return code

@@ -22,6 +22,8 @@ from yamlconfig import ConfigError
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", help="server config (YAML), e.g. configs/server.yaml")
     p.add_argument("--new-token", metavar="DEVICE", help="print a new token for DEVICE and its config line, then exit")
+    p.add_argument("--new-viewer-token", metavar="NAME",
+                   help="print a new dashboard login for NAME (the token is the password) and its config line, then exit")
     p.add_argument("--host", help="override the config's bind address")
     p.add_argument("--port", type=int, help="override the config's port")
 
@@ -29,13 +31,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from contract.names import NAME_PATTERN
 
-    if args.new_token:
+    if args.new_token or args.new_viewer_token:
         from trainer.ingest.tokens import new_token_text
 
-        if not NAME_PATTERN.fullmatch(args.new_token) or len(args.new_token) > 64:
-            print(f"dexwild: error: {args.new_token!r} is not a device name (letters, digits, '_', '.', '-')", file=sys.stderr)
+        name = args.new_token or args.new_viewer_token
+        if not NAME_PATTERN.fullmatch(name) or len(name) > 64:
+            print(f"dexwild: error: {name!r} is not a name (letters, digits, '_', '.', '-')", file=sys.stderr)
             return 2
-        sys.stdout.write(new_token_text(args.new_token))
+        sys.stdout.write(new_token_text(name, viewer=not args.new_token))
         return 0
     if not args.config:
         print("dexwild: error: serve needs --config <server.yaml> (or --new-token DEVICE)", file=sys.stderr)

@@ -11,6 +11,15 @@ tokens:
   # Delete this line on any server that other machines can reach.
   - {device: local-test, sha256: "b50a2b1eeb28e606c66ff201633fe403bf93183c2085c541143b1effef57dd7f"}
 
+# People allowed to see the dashboard (GET /, the processing report): HTTP Basic, user = name,
+# password = the viewer's token; only its sha256 here. Device tokens do not open it; with no viewer
+# the dashboard is off (403). Make one with `dexwild serve --new-token NAME`; its line goes here
+# with `name:` in place of `device:`. Revoke one by deleting its line and restarting.
+viewers:
+  # FOR LOCAL TESTS ONLY: the password is `dw_local-test-viewer-not-a-secret`, written here in the open.
+  # Delete this line on any server that other machines can reach.
+  - {name: local-test, sha256: "0a766774e42be1f99e1db258b20ba3842bc72b7450b2dfaa9f22a8df6896bf82"}
+
 max_upload_bytes: 68719476736   # 64 GiB: larger uploads get 413
 min_free_bytes: 1073741824      # 1 GiB: creation answers 507 when the disk would keep less free
 expiry_days: 7                  # incomplete uploads are removed this long after their last write

@@ -6,7 +6,8 @@ Commands: status, start, stop, toggle, delete_last, restore (episode_id), set_se
 location, task), quit; and for a window in another process: info (RecorderInfo), gui_poll
 (status + the trigger actions queued for the window; marks a window attached), key (key: a
 trigger key pressed in the window), latest (topics, since: the newest JPEG per image topic newer
-than `since`, base64) and tracking (the live cube check's state, marker corners included).
+than `since`, base64), tracking (the live cube check's state, marker corners included) and
+upload_retry (the uploader beside the recorder tries again now; gui_poll carries its state as `upload`).
 
 The socket is the recorder's remote control, so it must neither be open to other users (it is
 created 0600 whatever the umask) nor be able to slow the recording down: request lines are capped,

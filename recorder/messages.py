@@ -1,5 +1,6 @@
 """What the recorder is told and tells: its settings, the status snapshot the GUI and the control
-socket read, the summary of a finished episode, and the errors of commands and of start-up.
+socket read, the summary of a finished episode, the errors of commands and of start-up, and the
+uploader's state as the window shows it (UploadView: the uploader runs in the recorder process).
 
 Plain data with no threads, so the GUI (ui/) and the socket can import it without the recorder.
 """
@@ -186,3 +187,50 @@ class RecorderInfo:
             return cls(**d)
         except (KeyError, TypeError, ValueError, AttributeError) as e:
             raise ValueError(f"not a recorder's info ({type(e).__name__}: {e})") from None
+
+
+UPLOAD_PHASES = ("queued", "uploading", "done", "failed", "elsewhere")
+
+
+@dataclass(frozen=True)
+class UploadView:
+    """The recorder process's uploader as the window shows it (`gui_poll`'s `upload`; app/recorder_upload.py
+    makes it). Plain data, so the window needs no uploader/ code. `phase`: queued (waiting its turn or
+    paused while recording), uploading, done (nothing left to send), failed (`error` says why in
+    plain words; Retry now helps), elsewhere (another uploader on this computer has the data root)."""
+
+    phase: str
+    error: str = ""  # plain words ("no network (...)", "server refused the token"); "" when none
+    paused: str = ""  # "" or why no chunk goes out: "recording", "paused"
+    queued: int = 0
+    uploading: int = 0  # sending, or sent and waiting for the server's verification
+    done: int = 0  # verified by the server
+    failed: int = 0  # need Retry now (or a person)
+    batch_episodes: int = 0  # episodes of the current batch (those pending since the queue was last empty)
+    batch_done: int = 0  # of them, verified
+    bytes_total: int = 0  # of the current batch
+    bytes_done: int = 0
+    rate_bps: float = 0.0  # bytes per second while sending
+    retry_in_s: float = 0.0  # a backoff under way: seconds until the next try
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> UploadView:
+        """Keys a newer recorder added are ignored; ValueError in one line when it is not an upload view."""
+        try:
+            d = _known(cls, data)
+            for f in fields(cls):
+                if f.name not in d:
+                    continue
+                kind = {"int": int, "float": float, "str": str}[str(f.type)]
+                value = d[f.name]
+                if isinstance(value, bool) or not isinstance(value, (int, float) if kind is float else kind):
+                    raise TypeError(f"{f.name} is {value!r}, not {kind.__name__}")
+                d[f.name] = kind(value)
+            if d.get("phase") not in UPLOAD_PHASES:
+                raise ValueError(f"phase {d.get('phase')!r} is not one of {', '.join(UPLOAD_PHASES)}")
+            return cls(**d)
+        except (TypeError, ValueError, AttributeError) as e:
+            raise ValueError(f"not an upload state ({type(e).__name__}: {e})") from None

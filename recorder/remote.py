@@ -2,7 +2,8 @@
 RecorderClient in the field (recorder/client.py has the interface).
 
 A thread of its own polls the recorder (`gui_poll`, 10 times a second): the status snapshot the
-window redraws from and the trigger actions left for the window. So the GUI thread never waits
+window redraws from, the trigger actions left for the window and the uploader's state (which
+the recorder process runs). So the GUI thread never waits
 for the socket, and the recorder knows a window is attached. When the recorder stops answering,
 `problem()` says so (and where its log is) and the poll goes on, slower: a recorder that comes
 back (restarted by systemd, or by hand) is attached again by itself, and `attach_count()` tells
@@ -12,15 +13,17 @@ from __future__ import annotations
 
 import base64
 import binascii
+import logging
 import threading
 import time
 from pathlib import Path
 from typing import Any
 
 from recorder.control import ControlError, send_command
-from recorder.messages import CommandRefused, RecorderInfo, RecorderStatus, tracking_from_dict
+from recorder.messages import CommandRefused, RecorderInfo, RecorderStatus, UploadView, tracking_from_dict
 from recorder.tracking_monitor import TrackingState
 
+log = logging.getLogger(__name__)
 POLL_S = 0.1  # the window redraws at 10 Hz
 GONE_POLL_S = 0.5  # how often a recorder that stopped answering is looked for again
 POLL_TIMEOUT_S = 3.0  # a poll waits this long for the reply (the recorder answers in ~1 ms)
@@ -43,6 +46,8 @@ class RemoteClient:
         self._status: RecorderStatus | None = None
         self._status_sent = 0  # when the request behind _status was sent (an older reply never wins)
         self._pending: list[str] = []
+        self._upload: UploadView | None = None
+        self._upload_problem = ""
         self._problem = ""
         self._attaches = 0
         self._stop = threading.Event()
@@ -89,9 +94,16 @@ class RemoteClient:
             self._attach()
             return
         pending = [str(a) for a in reply.get("pending", [])]
-        if pending:
-            with self._lock:
-                self._pending.extend(pending)
+        upload = self._upload
+        try:
+            upload = None if reply.get("upload") is None else UploadView.from_dict(reply["upload"])
+        except ValueError as e:  # the recorder still answers: keep the last good view, say it once in the log
+            if str(e) != self._upload_problem:
+                log.warning("gui_poll: %s", e)
+            self._upload_problem = str(e)
+        with self._lock:
+            self._pending.extend(pending)
+            self._upload = upload
 
     def _run(self) -> None:
         while not self._stop.wait(GONE_POLL_S if self._problem else self._poll_s):
@@ -142,6 +154,10 @@ class RemoteClient:
         with self._lock:
             out, self._pending = self._pending, []
         return out
+
+    def upload_state(self) -> UploadView | None:
+        with self._lock:
+            return self._upload
 
     # ---- calls that wait for the recorder (worker threads) ----------------------------------
     def perform(self, action: str, args: dict[str, Any] | None = None) -> Any:

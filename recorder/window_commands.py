@@ -1,8 +1,10 @@
 """The control socket's commands for a collector window in another process (recorder/remote.py is
 that window's side): what the recorder is (`info`), its status with the trigger actions queued for
 the window (`gui_poll`), a trigger key pressed in the window (`key`), the newest camera frames
-(`latest`) and the live cube check (`tracking`). A reply is one JSON line like every other; a
-720p JPEG in base64 makes it ~200 KB, which the socket and `send_command` carry whole.
+(`latest`), the live cube check (`tracking`) and the uploader's Retry now (`upload_retry`; the
+uploader's state rides on every `gui_poll` as `upload`, null when none is configured). A reply is
+one JSON line like every other; a 720p JPEG in base64 makes it ~200 KB, which the socket and
+`send_command` carry whole.
 """
 from __future__ import annotations
 
@@ -48,24 +50,33 @@ class WindowLink:
     """What the socket offers a window in another process: `on_key` presses a trigger key (the
     recorder's TriggerMap.press), `on_poll` marks the window attached and returns the actions
     queued for it (TriggerDispatch.window_polled); `palm_rotations`, `trigger_keys` and `output`
-    go into `info`."""
+    go into `info`. `upload` returns the uploader's state as a plain dict (recorder.messages.UploadView;
+    it must not block: the recorder process keeps it ready) and `on_upload_retry` is its Retry
+    now; both None when no uploader is configured (the recorder may not import uploader/)."""
 
     on_key: Callable[[str], str | None] | None = None
     on_poll: Callable[[], list[str]] | None = None
     palm_rotations: dict[str, int] = field(default_factory=dict)
     trigger_keys: dict[str, str] = field(default_factory=dict)
     output: str = ""  # where the recorder's output can be read (a log file, the journal)
+    upload: Callable[[], dict[str, Any] | None] | None = None
+    on_upload_retry: Callable[[], None] | None = None
 
 
 def window_answer(recorder: Recorder, link: WindowLink, cmd: str, req: dict[str, Any]) -> dict[str, Any]:
-    """The replies to the window's commands (info, gui_poll, key, latest, tracking)."""
+    """The replies to the window's commands (info, gui_poll, key, latest, tracking, upload_retry)."""
     if cmd == "info":
         info = recorder_info(recorder, link.palm_rotations, link.trigger_keys, link.output)
         return {"ok": True, "result": info.to_dict()}
     if cmd == "gui_poll":
         pending = link.on_poll() if link.on_poll is not None else []
         return {"ok": True, "result": None, "pending": pending, "session": recorder.session,
-                "status": recorder.status().to_dict()}
+                "status": recorder.status().to_dict(), "upload": _upload(link)}
+    if cmd == "upload_retry":
+        if link.on_upload_retry is None:
+            raise CommandRefused(NO_UPLOADER)
+        link.on_upload_retry()
+        return {"ok": True, "result": None, "upload": _upload(link)}
     if cmd == "key":
         if link.on_key is None:
             raise CommandRefused("this recorder takes no trigger keys")
@@ -83,4 +94,9 @@ def window_answer(recorder: Recorder, link: WindowLink, cmd: str, req: dict[str,
     return {"ok": True, "result": None if state is None else asdict(state)}
 
 
-WINDOW_COMMANDS = ("info", "gui_poll", "key", "latest", "tracking")
+def _upload(link: WindowLink) -> dict[str, Any] | None:
+    return link.upload() if link.upload is not None else None
+
+
+NO_UPLOADER = "no uploader is configured for this rig: add an upload: section to the rig config (docs/UPLOAD.md)"
+WINDOW_COMMANDS = ("info", "gui_poll", "key", "latest", "tracking", "upload_retry")

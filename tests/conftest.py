@@ -21,6 +21,9 @@ needs_shared = pytest.mark.skipif(
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
+# The upload tests' fixtures (live ingest server, episode, proxy), shared by several modules.
+pytest_plugins = ["tests.upload_fixtures"]
+
 
 def official_messages(path: Path):
     """(topic, log_time, publish_time, decoded) via the official mcap reader, in file order.

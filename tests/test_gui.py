@@ -220,7 +220,7 @@ def test_previews_tracking_view_upload_panel_and_session_memory(qtbot, gui, tmp_
     gui.show_tracking_view()
     qtbot.waitUntil(lambda: gui.tracking_view.view.shown > 0, timeout=5000)
     gui.tracking_view.close()
-    assert gui.upload_label.text() == "Upload: uploader not configured"
+    assert gui.upload_label.text() == "Upload: not configured (see docs/UPLOAD.md)"
     gui.location.setCurrentText("Lab")
     _commands_done(qtbot, gui)
     assert gui.client.recorder.status().location == "Lab"

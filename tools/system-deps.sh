@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
 # The system packages the test suite needs (Debian/Ubuntu), installed when they are missing:
 #   xvfb + xdotool: a real pynput listener on a virtual screen, receiving the clicker's keys;
-#   imagemagick + the xcb libraries: the GUI on Qt's xcb platform under Xvfb, and its screenshot.
+#   imagemagick + the xcb libraries: the GUI on Qt's xcb platform under Xvfb, and its screenshot;
+#   chromium: the ingest server's dashboard in a real headless browser (tests/test_dashboard.py).
 # As root (or with passwordless sudo) it runs apt-get; otherwise it stops with the one command to run.
 set -euo pipefail
-packages=(xvfb xdotool imagemagick libxcb-cursor0 libxkbcommon-x11-0 libegl1 libxcb-icccm4 libxcb-keysyms1)
+packages=(xvfb xdotool imagemagick libxcb-cursor0 libxkbcommon-x11-0 libegl1 libxcb-icccm4 libxcb-keysyms1 chromium)
 need=()
 for p in "${packages[@]}"; do
   dpkg -s "$p" >/dev/null 2>&1 || need+=("$p")

@@ -36,6 +36,7 @@ from recorder.recorder import Recorder
 from ui import style
 from ui.commands import CommandRunner
 from ui.previews import PreviewWorker
+from ui.upload_panel import UploadPanel
 from ui.widgets import Banners, DeviceTiles, ImageView, RecordingIndicator, TrackingPanel
 
 REFRESH_MS = 100
@@ -56,7 +57,6 @@ class GuiSettings:
     debounce_s: float = 0.3
     palm_rotations: dict[str, int] = field(default_factory=dict)  # palm image topic -> mounting rotation
     session_file: Path | None = None  # where the last collector/location/task choice is remembered
-    uploader_state: object | None = None  # callable returning the uploader's state, when one exists
 
 
 def load_last_session(path: Path | None) -> dict[str, str]:
@@ -165,6 +165,11 @@ class MainWindow(QMainWindow):
         self.undo_button = self._button("Undo delete", self.undo_delete)
         row.addWidget(self.delete_button)
         row.addWidget(self.undo_button)
+        # The recorder process's uploader (client.upload_state); its Retry now, shown only when an
+        # upload failed, sits in this row so that it takes no height of its own.
+        self.upload_panel = UploadPanel(retry_inline=False)
+        self.upload_panel.retry_clicked.connect(lambda: self.runner.run("upload_retry"))
+        row.addWidget(self.upload_panel.retry)
         left.addLayout(row)
         self.last_label = QLabel()
         self.last_label.setWordWrap(True)
@@ -178,9 +183,8 @@ class MainWindow(QMainWindow):
                 previews.addWidget(self.palm_views[topic], i // 2, i % 2)
             previews.setColumnStretch(2, 1)
             left.addLayout(previews)
-        self.upload_label = QLabel()
-        self.upload_label.setStyleSheet("font-size: 10pt;")
-        left.addWidget(self.upload_label)
+        self.upload_label = self.upload_panel.line
+        left.addWidget(self.upload_panel)
         left.addStretch(1)
         body.addLayout(left, 5)
 
@@ -340,13 +344,7 @@ class MainWindow(QMainWindow):
             self.tracking_view.view.show_rgb(images[topics.TRACKING_IMAGE])
 
     def _show_upload(self) -> None:
-        state_fn = self.settings.uploader_state
-        if state_fn is None:
-            self.upload_label.setText("Upload: uploader not configured")
-            return
-        s = state_fn()
-        self.upload_label.setText(f"Upload: {s.queued} queued, {s.uploading} uploading, {s.done} done"
-                                  + (f"\nLast error: {s.last_error}" if s.last_error else ""))
+        self.upload_panel.show_view(self.client.upload_state())
 
     def _banner_items(self, st: RecorderStatus, gone: str = "") -> list[tuple[str, str]]:
         if gone:  # alone: everything else shown is the recorder's state when it was last seen

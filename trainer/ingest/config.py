@@ -30,11 +30,28 @@ class TokenEntry:
 
 
 @dataclass
+class ViewerEntry:
+    """One person allowed to see the dashboard (GET /, /report/): a name and the sha256 (hex) of a
+    viewer token. Separate from device tokens: a mini-PC left in a hotel must not open the lab's data."""
+
+    name: str
+    sha256: str
+
+    def validate(self) -> None:
+        if not NAME_PATTERN.fullmatch(self.name) or len(self.name) > 64:
+            raise ConfigValueError("name", f"{self.name!r} is not a viewer name (letters, digits, '_', '.', '-')")
+        if not _HEX64.fullmatch(self.sha256):
+            raise ConfigValueError("sha256", "expected the token's sha256 as 64 lowercase hex digits "
+                                             "(make one with `dexwild serve --new-token NAME`)")
+
+
+@dataclass
 class ServerConfig:
     store: Path = Path("server-store")  # relative: to the config file's folder
     host: str = "127.0.0.1"  # local by default; TLS and the outside world go through a reverse proxy
     port: int = 8750
     tokens: list[TokenEntry] = field(default_factory=list)
+    viewers: list[ViewerEntry] = field(default_factory=list)  # the dashboard (HTTP Basic); none: it is off
     max_upload_bytes: int = 64 * GiB
     min_free_bytes: int = 1 * GiB  # creation answers 507 when an upload would leave less free
     expiry_days: float = 7.0  # incomplete uploads are removed this long after their last write
@@ -65,6 +82,11 @@ class ServerConfig:
             if t.device in seen:
                 raise ConfigValueError(f"tokens[{i}].device", f"{t.device!r} is listed twice (first: tokens[{seen[t.device]}])")
             seen[t.device] = i
+        names: dict[str, int] = {}
+        for i, v in enumerate(self.viewers):
+            if v.name in names:
+                raise ConfigValueError(f"viewers[{i}].name", f"{v.name!r} is listed twice (first: viewers[{names[v.name]}])")
+            names[v.name] = i
 
 
 def load_server_config(path: str | os.PathLike[str]) -> ServerConfig:

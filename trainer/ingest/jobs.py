@@ -3,7 +3,9 @@
 Episode rows say what the server decided (stored, rejected, deleted) and why. Job rows are the work
 the processing side takes: queued -> running -> done | failed. `claim()` moves one job to running in
 a single transaction, so two workers never take the same job; a worker that dies leaves its job
-running, and `requeue_running()` (at the processing side's start) puts such jobs back.
+running, and `requeue_running()` (at the processing side's start) puts such jobs back. `claim_all()`
+takes every queued job at once (one processing run per batch); `retry()` puts a job back after a
+failed attempt.
 """
 from __future__ import annotations
 
@@ -133,20 +135,28 @@ class IngestDB:
 
     def claim(self, kinds: tuple[str, ...] = ("process", "remove")) -> Job | None:
         """The oldest queued job of these kinds, now running (its attempts counted), or None."""
+        jobs = self._claim(kinds, 1)
+        return jobs[0] if jobs else None
+
+    def claim_all(self, kinds: tuple[str, ...] = ("process", "remove")) -> list[Job]:
+        """Every queued job of these kinds, now running (attempts counted), oldest first: the batch
+        that one processing run takes (`dexwild process --watch`, trainer/ingest/watch.py)."""
+        return self._claim(kinds, -1)
+
+    def _claim(self, kinds: tuple[str, ...], limit: int) -> list[Job]:
         marks = ",".join("?" * len(kinds))
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
+            self._db.execute("BEGIN IMMEDIATE")  # one transaction: a second worker gets none of these
             try:
-                row = self._db.execute(f"SELECT job_id FROM jobs WHERE state = 'queued' AND kind IN ({marks}) "
-                                       "ORDER BY job_id LIMIT 1", kinds).fetchone()
-                if row is None:
-                    self._db.execute("COMMIT")
-                    return None
-                self._db.execute("UPDATE jobs SET state = 'running', attempts = attempts + 1, updated_unix = ? WHERE job_id = ?",
-                                 (time.time(), row[0]))
-                job = Job(*self._db.execute("SELECT * FROM jobs WHERE job_id = ?", (row[0],)).fetchone())
+                ids = [r[0] for r in self._db.execute(f"SELECT job_id FROM jobs WHERE state = 'queued' AND kind IN ({marks}) "
+                                                      "ORDER BY job_id LIMIT ?", (*kinds, limit)).fetchall()]
+                now = time.time()
+                for job_id in ids:
+                    self._db.execute("UPDATE jobs SET state = 'running', attempts = attempts + 1, updated_unix = ? "
+                                     "WHERE job_id = ?", (now, job_id))
+                jobs = [Job(*self._db.execute("SELECT * FROM jobs WHERE job_id = ?", (i,)).fetchone()) for i in ids]
                 self._db.execute("COMMIT")
-                return job
+                return jobs
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
@@ -157,6 +167,13 @@ class IngestDB:
         with self._lock:
             self._db.execute("UPDATE jobs SET state = ?, error = ?, updated_unix = ? WHERE job_id = ? AND state = 'running'",
                              (state, error, time.time(), job_id))
+
+    def retry(self, job_id: int, error: str) -> None:
+        """A running job back to queued after a failed attempt, its reason kept (the next claim
+        counts one more attempt)."""
+        with self._lock:
+            self._db.execute("UPDATE jobs SET state = 'queued', error = ?, updated_unix = ? WHERE job_id = ? AND state = 'running'",
+                             (error, time.time(), job_id))
 
     def requeue_running(self) -> int:
         """Jobs left running by a worker that died go back to queued; returns how many."""

@@ -4,7 +4,8 @@ Request bodies are streamed to disk in blocks of `write_block_bytes` by a worker
 whole); a PATCH answers only after fsync, so `Upload-Offset` is always bytes durably on disk. One
 PATCH writes an upload at a time: a newer one asks a hanging older one to stop (a connection that
 died without the server noticing) and waits for it, as tusd does. The wire protocol is in
-docs/UPLOAD.md.
+docs/UPLOAD.md. `GET /` is the data manager's dashboard and `GET /report/...` the processing report,
+both for viewers only (trainer/ingest/dashboard.py).
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from fastapi.responses import JSONResponse, Response
 from contract.manifest import MAX_MANIFEST_BYTES
 from contract.names import UnsafeName, check_name
 from trainer.ingest.config import ServerConfig
+from trainer.ingest.dashboard import Dashboard, ViewerCheck
 from trainer.ingest.episodes import EpisodeBook, Outcome
 from trainer.ingest.jobs import IngestDB
 from trainer.ingest.tokens import TokenCheck
@@ -80,6 +82,7 @@ class IngestServer:
         self.uploads = UploadTable(config.store)
         self.book = EpisodeBook(config.store, self.uploads, self.db)
         self._pool = ThreadPoolExecutor(max_workers=16, thread_name_prefix="ingest-io")
+        self.dashboard = Dashboard(config.store, self.db, self.uploads, ViewerCheck(config.viewers), self._in_thread)
         self._settle_lock: asyncio.Lock | None = None  # one completion or deletion at a time
 
     # -- life ------------------------------------------------------------------------------------
@@ -343,4 +346,8 @@ def build_app(config: ServerConfig) -> FastAPI:
     app.add_api_route("/episodes", server.list_episodes, methods=["GET"])
     app.add_api_route("/episodes/{episode_id}", server.episode, methods=["GET"])
     app.add_api_route("/episodes/{episode_id}", server.delete_episode, methods=["DELETE"])
+    app.add_api_route("/", server.dashboard.home, methods=["GET"])
+    for path in ("/report", "/report/"):
+        app.add_api_route(path, server.dashboard.report_index, methods=["GET"])
+    app.add_api_route("/report/{name:path}", server.dashboard.report, methods=["GET"])
     return app

@@ -19,12 +19,15 @@ def new_token() -> str:
     return PREFIX + secrets.token_urlsafe(32)
 
 
-def new_token_text(device: str) -> str:
-    """What `dexwild serve --new-token DEVICE` prints: the token once, and the config line with its hash."""
+def new_token_text(name: str, viewer: bool = False) -> str:
+    """What `dexwild serve --new-token DEVICE` (or `--new-viewer-token NAME`) prints: the token once,
+    and the config line with its hash."""
     token = new_token()
-    return (f"token for {device} (shown once; put it in the device's uploader config): {token}\n"
-            f"add to the server config under tokens:\n"
-            f'  - {{device: {device}, sha256: "{token_hash(token)}"}}\n')  # quoted: an all-digit hash is still a string
+    use, section, key = (("it is the dashboard password", "viewers", "name") if viewer
+                         else ("put it in the device's uploader config", "tokens", "device"))
+    return (f"{'viewer ' if viewer else ''}token for {name} (shown once; {use}): {token}\n"
+            f"add to the server config under {section}:\n"
+            f'  - {{{key}: {name}, sha256: "{token_hash(token)}"}}\n')  # quoted: an all-digit hash is still a string
 
 
 class TokenCheck:

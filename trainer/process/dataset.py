@@ -161,9 +161,16 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
         "wrist_smooth_order": config.wrist_smooth_order, "wrist_outliers": outliers,
         **(extra or {}),
     })
+    # Swapped in by two renames: a reader, or a run killed at any point, never finds a half-written
+    # or half-removed dataset at `path` (for an instant, none). A derived dataset, rebuilt from the
+    # cache, so the old one is simply removed; raw episodes are elsewhere.
+    old = path.with_name(path.name + ".old")
+    if old.exists():
+        shutil.rmtree(old)
     if path.exists():
-        shutil.rmtree(path)  # a derived dataset, rebuilt from the cache; raw episodes are elsewhere
+        path.rename(old)
     tmp.rename(path)
+    shutil.rmtree(old, ignore_errors=True)
     return DatasetSummary(path, len(outcomes), int(ends[-1]), data["action"].shape[1], data["state"].shape[1],
                           clipped, before, after, wrist_outliers=outliers)
 

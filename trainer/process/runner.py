@@ -3,13 +3,15 @@
 Per episode the work is cached under `<store>/work/<config fingerprint>/<episode_id>.{json,npz}`,
 keyed by the episode's sha256: a rerun with the same config skips it. One failing episode is
 reported as rejected and never stops the batch. Datasets and the report are rebuilt every run
-from the cache (cheap). Workers write their results to the store themselves, so on a cluster
-the store must be on storage every node sees.
+from the cache (cheap), each swapped in whole (`write_dataset`); a dataset that no kept episode
+fills any more (its last ones deleted) is removed. Workers write their results to the store
+themselves, so on a cluster the store must be on storage every node sees.
 """
 from __future__ import annotations
 
 import json
 import logging
+import shutil
 import sys
 import traceback
 from dataclasses import dataclass, field
@@ -174,8 +176,9 @@ def _add_fidelity(work: Path, datasets: list[DatasetSummary], records: dict[str,
         ds.truth = pooled
 
 
-def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, workers: int, ray_address: str | None,
-                  tick: Callable[[], None]) -> list[dict]:
+def init_ray(workers: int, ray_address: str | None) -> None:
+    """Ray for the runs of this process, once (a watcher starts it before installing its signal
+    handlers, since ray.init installs its own for SIGTERM)."""
     import ray
 
     if not ray.is_initialized():
@@ -183,6 +186,13 @@ def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, wor
             ray.init(address=ray_address, log_to_driver=False)
         else:
             ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+
+
+def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, workers: int, ray_address: str | None,
+                  tick: Callable[[], None]) -> list[dict]:
+    import ray
+
+    init_ray(workers, ray_address)
     task = ray.remote(num_cpus=1)(_ray_task)
     pending = [task.remote(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)) for e in todo]
     results = []
@@ -191,6 +201,16 @@ def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, wor
         results.extend(ray.get(done))
         tick()
     return results
+
+
+def _drop_stale(out_dir: Path, written: list[DatasetSummary]) -> None:
+    """Dataset stores this run did not write (no kept episode of theirs is left in the raw store)
+    and side names left by a killed run: derived data, so removed rather than left out of date."""
+    keep = {d.path.name for d in written}
+    for p in out_dir.iterdir():
+        ours = ".zarr" in p.name and p.name.endswith((".zarr", ".new", ".old", ".writing"))
+        if ours and p.is_dir() and p.name not in keep:
+            shutil.rmtree(p)
 
 
 def process_store(
@@ -231,6 +251,7 @@ def process_store(
         write_dataset(out_dir / f"{dataset_name(emb, list(sides))}.zarr", outs, config, {"config_fingerprint": work.name})
         for (emb, sides), outs in sorted(groups.items())
     ]
+    _drop_stale(out_dir, datasets)
     _add_fidelity(work, datasets, records, config)
     from trainer.process.report import write_report
 
