@@ -284,7 +284,8 @@ class IngestServer:
             return device
         return JSONResponse(self.book.stored())
 
-    async def episode(self, request: Request, episode_id: str) -> Response:
+    def _episode_device(self, request: Request, episode_id: str) -> str | Response:
+        """The device asking about an episode by id (an /episodes/<id> route), or the refusal."""
         device = self._device(request, tus=False)
         if isinstance(device, Response):
             return device
@@ -292,6 +293,12 @@ class IngestServer:
             check_name(episode_id, "episode_id")
         except UnsafeName as e:
             return _text(400, str(e))
+        return device
+
+    async def episode(self, request: Request, episode_id: str) -> Response:
+        device = self._episode_device(request, episode_id)
+        if isinstance(device, Response):
+            return device
         status = self.book.status(episode_id)
         if status is None:
             why = "was deleted" if self.book.deleted(episode_id) else "is not known here"
@@ -299,13 +306,9 @@ class IngestServer:
         return JSONResponse(status)
 
     async def delete_episode(self, request: Request, episode_id: str) -> Response:
-        device = self._device(request, tus=False)
+        device = self._episode_device(request, episode_id)
         if isinstance(device, Response):
             return device
-        try:
-            check_name(episode_id, "episode_id")
-        except UnsafeName as e:
-            return _text(400, str(e))
         async with self._settling():
             found = await self._in_thread(self.book.delete, episode_id, device)
         if found is None:
