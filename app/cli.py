@@ -24,7 +24,7 @@ def _rig(args: argparse.Namespace) -> RigConfig:
     return load_rig_config(Path(args.config), Path(args.data_root) if getattr(args, "data_root", None) else None)
 
 
-def _store(args: argparse.Namespace):
+def _store(args: argparse.Namespace, must_exist: bool = True):
     from recorder.store import EpisodeStore
 
     if args.data_root:
@@ -33,7 +33,7 @@ def _store(args: argparse.Namespace):
         root = _rig(args).data_root
     else:
         raise UsageError("give --config <rig.yaml> or --data-root <folder>")
-    if not root.is_dir():
+    if not root.is_dir() and must_exist:
         raise UsageError(f"{root}: no such data folder")
     return EpisodeStore(root)
 
@@ -138,7 +138,11 @@ def _recover(store) -> int:
 def cmd_episodes(args: argparse.Namespace) -> int:
     from app.report import episodes_table
 
-    store = _store(args)
+    store = _store(args, must_exist=not (args.action == "list" and not args.json))  # none yet: said below
+    if args.action == "list" and not args.json and not store.root.is_dir():
+        print(f"No episodes yet: nothing has been recorded in {store.root} (the recorder makes that folder at its "
+              "first start; if episodes should be there, check --data-root and that the data disk is mounted).")
+        return 0
     if args.action == "restore":
         return _restore(args, store)
     if args.action == "recover":
@@ -146,6 +150,11 @@ def cmd_episodes(args: argparse.Namespace) -> int:
     entries = store.episodes(include_trash=args.all)
     for problem in store.problems:
         print(f"skipped {problem}", file=sys.stderr)
+    if not entries and not args.json:
+        trashed = not args.all and (store.root / "trash").is_dir()
+        print((f"No episodes in {store.root} but those in the trash (--all lists them)." if trashed else
+               f"No episodes yet in {store.root}.") + " Record one with the pedal in `dexwild gui` or with `dexwild record`.")
+        return 0
     print(json.dumps([e.manifest.__dict__ for e in entries], indent=1) if args.json else episodes_table(entries))
     return 0
 
@@ -342,6 +351,12 @@ def build_parser() -> argparse.ArgumentParser:
     sv = sub.add_parser("serve", help="the ingest server: receives episodes from the uploaders (tus)")
     serve_arguments(sv)
     sv.set_defaults(func=serve_main)
+
+    from app.train import add_arguments as train_arguments, main as train_main
+
+    tr = sub.add_parser("train", help="co-train a policy on human + robot datasets (docs/TRAINING.md)")
+    train_arguments(tr)
+    tr.set_defaults(func=train_main)
     return p
 
 

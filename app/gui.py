@@ -9,7 +9,9 @@ recording leaves the episode recording, and a new window attaches and shows the 
 """
 from __future__ import annotations
 
+import ctypes
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -17,6 +19,7 @@ import time
 from dataclasses import dataclass
 from datetime import datetime
 from pathlib import Path
+from typing import Callable, Mapping
 
 from app.config import RigConfig, load_rig_config
 from app.headless import rig_palm_rotations
@@ -134,8 +137,74 @@ def _why_it_ended(spawned: SpawnedRecorder) -> str:
 
 def _problem_title(text: str) -> tuple[str, str]:
     if "is using" in text or "already running" in text:
-        return "Already running", "Stop the other recorder first."
+        return "Already running", "Close it (or stop it) first, then start the window again."
     return "Cannot record here", "Ask whoever set up this computer to fix it."
+
+
+def _program_of(pid: int) -> str:
+    """What the process `pid` is, in collector words, from its command line."""
+    try:
+        args = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return ""
+    if "gui" in args:
+        return "another DexWild window"
+    if "record" in args:
+        return ("the recorder of another DexWild window" if "--quit-when-unattached" in args
+                else "a DexWild recorder started by hand or by the computer's service")
+    if "episodes" in args:
+        return "a DexWild episodes command (restore or recover)"
+    return ""
+
+
+def already_running_words(problem: str, rig: RigConfig) -> str:
+    """A refusal because another program has this rig's data or control socket (lock.py,
+    control.py name a pid and a path) in collector words: who it is and what to do."""
+    if "is using" not in problem and "already running" not in problem:
+        return problem
+    m = re.search(r"pid (\d+)", problem)
+    who = (_program_of(int(m.group(1))) if m else "") or (
+        "a recovery of crashed episodes" if problem.startswith("a recovery") else "another DexWild recorder")
+    since = re.search(r"session \S+-(\d{8})T(\d{2})(\d{2})(\d{2})Z", problem)
+    started = f", started at {since.group(2)}:{since.group(3)} UTC" if since else ""
+    return (f"{who[0].upper()}{who[1:]} is already recording on this computer for rig {rig.rig.id}{started}"
+            + (f" (process {m.group(1)})" if m else "") + ". Only one can record at a time: use that window, or close it")
+
+
+# The system libraries Qt's xcb (X11) platform plugin loads, with the Debian/Ubuntu package of each
+# (from `ldd` on PySide6's libqxcb.so, Qt 6). Missing ones make QApplication abort with a long message.
+XCB_LIBRARIES = {
+    "libxcb-cursor.so.0": "libxcb-cursor0", "libxkbcommon-x11.so.0": "libxkbcommon-x11-0",
+    "libxcb-icccm.so.4": "libxcb-icccm4", "libxcb-image.so.0": "libxcb-image0",
+    "libxcb-keysyms.so.1": "libxcb-keysyms1", "libxcb-randr.so.0": "libxcb-randr0",
+    "libxcb-render-util.so.0": "libxcb-render-util0", "libxcb-shape.so.0": "libxcb-shape0",
+    "libxcb-xkb.so.1": "libxcb-xkb1", "libxcb-xfixes.so.0": "libxcb-xfixes0", "libxcb-sync.so.1": "libxcb-sync1",
+    "libX11-xcb.so.1": "libx11-xcb1", "libEGL.so.1": "libegl1", "libGL.so.1": "libgl1",
+    "libfontconfig.so.1": "libfontconfig1", "libdbus-1.so.3": "libdbus-1-3",
+}
+
+
+def qt_platform_problem(env: Mapping[str, str] = os.environ,
+                        load: Callable[[str], object] = ctypes.CDLL) -> str | None:
+    """Why Qt could not open a window here, in one line naming what to install; None when it can
+    (as far as can be told without letting Qt abort the process). Only the X11 plugin is checked:
+    offscreen, Wayland and others load what they need themselves."""
+    platform = env.get("QT_QPA_PLATFORM", "") or ("wayland" if env.get("WAYLAND_DISPLAY") else "xcb")
+    if platform.split(":")[0] != "xcb":
+        return None
+    if not env.get("DISPLAY"):
+        return ("no screen to show the window on (DISPLAY is not set): run `dexwild gui` on the rig's own screen, "
+                "or `dexwild record` to record without a window")
+    missing = []
+    for library, package in XCB_LIBRARIES.items():
+        try:
+            load(library)
+        except OSError:
+            missing.append(package)
+    if missing:
+        return (f"Qt cannot load its X11 platform plugin: install the system packages it needs with "
+                f"`sudo apt install {' '.join(missing)}`, then start `dexwild gui` again")
+    return None
 
 
 def _start_recorder(rig: RigConfig, config: Path, data_root: Path | None, replay: str | None, speed: float,
@@ -191,6 +260,9 @@ def run_gui(config: Path, data_root: Path | None = None, replay: str | None = No
 
     from ui.main_window import MainWindow
 
+    if QApplication.instance() is None and (qt_problem := qt_platform_problem()):
+        print(f"dexwild: error: {qt_problem}", file=sys.stderr)  # before Qt, which would abort
+        return 2
     app = QApplication.instance() or QApplication(sys.argv[:1])
     try:
         rig = load_rig_config(config, data_root)
@@ -213,7 +285,8 @@ def run_gui(config: Path, data_root: Path | None = None, replay: str | None = No
             advice = "Ask whoever set up this computer to fix it."
         if problem:
             print(f"dexwild: error: {problem}", file=sys.stderr)
-            return _show_problem(app, title, f"{problem}. {advice} Nothing was recorded or changed.")
+            shown = already_running_words(problem, rig)  # stderr keeps the pid and path, for whoever reads logs
+            return _show_problem(app, title, f"{shown}. {advice} Nothing was recorded or changed.")
     window = MainWindow(client, gui_settings(rig), session_from_recorder=spawned is None)
     window.quit_requested.connect(app.quit)
     watch = QTimer(window)
@@ -221,7 +294,7 @@ def run_gui(config: Path, data_root: Path | None = None, replay: str | None = No
         def ended() -> None:  # a recorder told to quit (`ctl quit`) takes its window along
             if spawned.proc.poll() == 0:
                 watch.stop()
-                window.close()
+                window.close_now()
 
         watch.timeout.connect(ended)
         watch.start(250)
@@ -232,6 +305,6 @@ def run_gui(config: Path, data_root: Path | None = None, replay: str | None = No
         return app.exec()
     finally:
         watch.stop()
-        window.close()
+        window.close_now()  # the program ends (closed after its question, or a signal): no more asking
         client.close()
         leave_recorder(sock, spawned, config)

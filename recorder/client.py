@@ -39,6 +39,10 @@ class RecorderClient(Protocol):
     def take_pending(self) -> list[str]:
         """Trigger actions the recorder left for the window (delete_last, quit); never blocks."""
 
+    def set_asking(self, asking: bool) -> None:
+        """The window opened (True) or closed (False) its delete question: while it is open, every
+        trigger action is handed to the window as its answer (TriggerDispatch); never blocks."""
+
     def upload_state(self) -> UploadView | None:
         """The recorder process's uploader, None when none is configured (never blocks)."""
 
@@ -90,6 +94,9 @@ class LocalClient:
 
     def take_pending(self) -> list[str]:
         return self.dispatch.window_polled()
+
+    def set_asking(self, asking: bool) -> None:
+        self.dispatch.window_polled(asking=asking)
 
     def upload_state(self) -> UploadView | None:
         data = self._upload() if self._upload is not None else None

@@ -12,9 +12,10 @@ from pathlib import Path
 from typing import Any
 
 from contract.health import DeviceHealth
+from contract.quality import QualityThresholds, Verdict
 from devices.clock import Clock
 from recorder.disk import DataRootError, check_data_root
-from contract.manifest import DEFAULT_FILE_MODE
+from contract.manifest import DEFAULT_FILE_MODE, Manifest
 from contract.metadata import EpisodeMeta
 from contract.writer import EpisodeFileWriter
 from recorder.lock import DataRootBusy, DataRootLock
@@ -61,6 +62,7 @@ class RecorderSettings:
     create_data_root: bool = False  # else the data root's parent must exist (an unmounted disk is an error)
     file_mode: int = DEFAULT_FILE_MODE  # episode files and manifests
     device_info: dict[str, dict[str, Any]] = field(default_factory=dict)  # name -> kind, side, fps, ...
+    quality: QualityThresholds = field(default_factory=QualityThresholds)  # the server's filter, forecast
 
     def open_episode(self, store: EpisodeStore, session: str, seq: int, clock: Clock, start_ns: int,
                      found: dict[str, dict[str, Any]] | None = None) -> EpisodeFileWriter:
@@ -99,6 +101,14 @@ class EpisodeSummary:
     drops: int
     stop_reason: str = ""
     tracked_share: dict[str, float | None] = field(default_factory=dict)  # live check, per side
+    # The shared verdict (contract/quality.py) on the recorder's estimates: a forecast of the server's.
+    verdict: Verdict | None = None
+
+    @classmethod
+    def of_manifest(cls, m: Manifest, verdict: Verdict) -> EpisodeSummary:
+        """An episode on disk (a restart, the one before a deleted one), as the card shows it."""
+        return cls(m.episode_id, m.file, m.duration_s, m.status, m.drops, m.stop_reason,
+                   dict(verdict.tracked_share), verdict)
 
 
 @dataclass(frozen=True)
@@ -109,7 +119,7 @@ class RecorderStatus:
     collector: str
     location: str
     task: str
-    count_at_location: int
+    count_at_location: int  # episodes here not in the trash
     episodes_target: int
     free_gb: float
     devices: list[DeviceHealth]
@@ -118,6 +128,7 @@ class RecorderStatus:
     recovered: list[str]
     tracking: TrackingState | None  # None on rigs without a tracking camera
     deletable: str | None = None  # the episode "delete last" would move to the trash
+    passed_at_location: int = 0  # of count_at_location, those the verdict keeps (the window's counter)
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -130,7 +141,10 @@ class RecorderStatus:
             d = _known(cls, data)
             d["devices"] = [DeviceHealth(**_known(DeviceHealth, h)) for h in d["devices"]]
             if d.get("last_episode") is not None:
-                d["last_episode"] = EpisodeSummary(**_known(EpisodeSummary, d["last_episode"]))
+                last = _known(EpisodeSummary, d["last_episode"])
+                if last.get("verdict") is not None:
+                    last["verdict"] = Verdict.from_dict(last["verdict"])
+                d["last_episode"] = EpisodeSummary(**last)
             if d.get("tracking") is not None:
                 d["tracking"] = tracking_from_dict(d["tracking"])
             d["recovered"] = list(d["recovered"])

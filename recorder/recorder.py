@@ -20,7 +20,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Callable
 
-from contract import topics
+from contract import quality, topics
 from devices.base import Device, Reading
 from devices.clock import Clock
 from contract.health import DeviceHealth
@@ -28,7 +28,7 @@ from devices.runner import DeviceRunner
 from recorder.cache import MessageCache, Stamped
 from recorder.disk import disk_line, free_text
 from recorder.episode import finish_episode
-from contract.manifest import STATUS_COMPLETE
+from contract.manifest import STATUS_COMPLETE, Manifest, manifest_path, write_manifest
 from contract.metadata import EpisodeMeta
 from contract.writer import EpisodeFileWriter
 from recorder.lock import DataRootLock
@@ -41,7 +41,7 @@ from recorder.messages import (
     session_name,
 )
 from recorder.recovery import RecoveryResult, recover_all
-from recorder.store import EpisodeStore, StoreError
+from recorder.store import EpisodeStore, StoreError, StoredEpisode
 from recorder.tracking_monitor import TrackingMonitor
 
 log = logging.getLogger(__name__)
@@ -83,7 +83,11 @@ class Recorder:
         self._episode: _Active | None = None
         self._session = session_name(settings.rig_id)
         self._seq = 0
-        self._session_episodes: list[str] = []
+        # This location's episodes not in the trash, oldest first: "delete last" walks back through
+        # them, across sessions (a restart), not only this session's.
+        self._stack: list[str] = []
+        self._starts: dict[str, int] = {}  # their start times (the stack's order)
+        self._passed: set[str] = set()  # of them, those the shared verdict (contract/quality.py) keeps
         self._last: EpisodeSummary | None = None
         self._message = ""
         self._recovered: list[RecoveryResult] = []
@@ -114,7 +118,9 @@ class Recorder:
             log.warning("%s: %s", r.partial.name, r.reason)
         for problem in self.store.problems:
             log.warning("skipped %s", problem)
-        self._count = self.store.count_at(self.settings.location)
+        self._load_location()
+        if self._stack:  # the card shows the newest episode here, of a session before this one too
+            self._last = self._summary_of(self.store.find(self._stack[-1], include_trash=False))
         self._free_gb = self.store.free_gb()
         self.disk_state = disk_line(self.settings.data_root, self.settings.min_free_gb_to_start)
         self._writer_thread.start()
@@ -220,7 +226,7 @@ class Recorder:
             if self._episode is not None:
                 raise CommandRefused("stop the episode before changing collector, location or task")
             self.settings.collector, self.settings.location, self.settings.task = collector, location, task
-            self._count = self.store.count_at(location)
+            self._load_location()
 
         self._call(apply)
 
@@ -239,6 +245,7 @@ class Recorder:
             location=self.settings.location,
             task=self.settings.task,
             count_at_location=self._count,
+            passed_at_location=len(self._passed),
             episodes_target=self.settings.episodes_target,
             free_gb=round(self._free_gb, 2),
             devices=devices,
@@ -246,7 +253,7 @@ class Recorder:
             message=self._message,
             recovered=[r.reason for r in self._recovered],
             tracking=self.tracking.state() if self.tracking is not None else None,
-            deletable=self._session_episodes[-1] if self._session_episodes and ep is None else None,
+            deletable=self._stack[-1] if self._stack and ep is None else None,
         )
 
     # ---- writer thread ---------------------------------------------------------------------
@@ -367,11 +374,15 @@ class Recorder:
             raise CommandRefused(self._message) from None
         self._window = None
         share = self.tracking.episode_stopped() if self.tracking is not None else {}
-        self._session_episodes.append(ep.episode_id)
+        verdict = self._judge(manifest, share)
         if ep.meta.location == self.settings.location:
             self._count += 1
+            self._stack.append(ep.episode_id)
+            self._starts[ep.episode_id] = manifest.start_unix_ns
+            if verdict.passes:
+                self._passed.add(ep.episode_id)
         self._last = EpisodeSummary(
-            ep.episode_id, manifest.file, manifest.duration_s, STATUS_COMPLETE, manifest.drops, reason, share
+            ep.episode_id, manifest.file, manifest.duration_s, STATUS_COMPLETE, manifest.drops, reason, share, verdict
         )
         self._episode = None  # last: a status() seeing "idle" sees the new count and last episode too
         return self._last
@@ -379,16 +390,21 @@ class Recorder:
     def _do_delete_last(self) -> str:
         if self._episode is not None:
             raise CommandRefused("stop the episode before deleting")
-        if not self._session_episodes:
-            raise CommandRefused("no episode recorded in this session to delete")
-        episode_id = self._session_episodes[-1]
+        if not self._stack:
+            raise CommandRefused(f"no episode recorded at {self.settings.location} to delete")
+        episode_id = self._stack[-1]
         try:
-            entry = self.store.trash(episode_id)
+            self.store.trash(episode_id)
         except StoreError as e:
             raise CommandRefused(str(e)) from None
-        self._session_episodes.pop()
-        if entry.manifest.meta.get("location") == self.settings.location:
-            self._count -= 1
+        self._stack.pop()
+        self._passed.discard(episode_id)
+        self._count -= 1
+        # The card goes on to the episode before it (the next one a delete would take).
+        try:
+            self._last = self._summary_of(self.store.find(self._stack[-1], include_trash=False)) if self._stack else None
+        except StoreError:
+            self._last = None
         return episode_id
 
     def _do_restore(self, episode_id: str) -> str:
@@ -398,6 +414,44 @@ class Recorder:
             raise CommandRefused(str(e)) from None
         if entry.manifest.meta.get("location") == self.settings.location:
             self._count += 1
-        if entry.manifest.meta.get("session") == self._session:
-            self._session_episodes.append(episode_id)
+            self._stack.append(episode_id)
+            self._starts[episode_id] = entry.manifest.start_unix_ns
+            self._stack.sort(key=self._start_of)
+            if self._verdict_of(entry.manifest).passes:
+                self._passed.add(episode_id)
+            if self._stack[-1] == episode_id:
+                self._last = self._summary_of(entry)
         return episode_id
+
+    # ---- the verdict (contract/quality.py, the server's thresholds) -----------------------------
+    def _judge(self, manifest: Manifest, share: dict[str, float | None]) -> quality.Verdict:
+        """The verdict on a finished episode from the live estimates, kept in its manifest's `extra`
+        so that the counter and the card after a restart judge it the same way."""
+        gaps = {s: manifest.topics[t].get("max_gap_ms", 0.0) / 1000.0
+                for s in self.settings.sides if (t := topics.glove_skeleton(s)) in manifest.topics}
+        verdict = quality.judge(manifest.duration_s, share, gaps, self.settings.quality)
+        manifest.extra[quality.LIVE_CHECK] = {"estimate": "recorder", "verdict": verdict.to_dict()}
+        try:
+            write_manifest(manifest_path(self.store.root / manifest.meta["session"] / manifest.file), manifest,
+                           self.settings.file_mode)
+        except OSError as e:  # the episode is complete; only the forecast is not kept
+            log.warning("%s: verdict not kept in the manifest (%s)", manifest.episode_id, e.strerror or e)
+        return verdict
+
+    def _verdict_of(self, manifest: Manifest) -> quality.Verdict:
+        return quality.manifest_verdict(manifest.duration_s, manifest.extra, self.settings.quality)
+
+    def _summary_of(self, entry: StoredEpisode) -> EpisodeSummary:
+        return EpisodeSummary.of_manifest(entry.manifest, self._verdict_of(entry.manifest))
+
+    def _start_of(self, episode_id: str) -> tuple[int, str]:
+        return self._starts.get(episode_id, 0), episode_id
+
+    def _load_location(self) -> None:
+        """This location's episodes from the store: the counts and the delete stack."""
+        here = [e for e in self.store.episodes()
+                if e.manifest.meta.get("location") == self.settings.location and not e.manifest.deleted]
+        self._starts = {e.manifest.episode_id: e.manifest.start_unix_ns for e in here}
+        self._stack = [e.manifest.episode_id for e in here]  # episodes() sorts by start
+        self._passed = {e.manifest.episode_id for e in here if self._verdict_of(e.manifest).passes}
+        self._count = len(here)

@@ -46,11 +46,13 @@ class RemoteClient:
         self._status: RecorderStatus | None = None
         self._status_sent = 0  # when the request behind _status was sent (an older reply never wins)
         self._pending: list[str] = []
+        self._asking: bool | None = None  # the window's question opened/closed, for the next poll to say
         self._upload: UploadView | None = None
         self._upload_problem = ""
         self._problem = ""
         self._attaches = 0
         self._stop = threading.Event()
+        self._wake = threading.Event()  # poll now (the window's question closed: the pedal is free again)
         self._thread: threading.Thread | None = None
 
     # ---- attaching ---------------------------------------------------------------------------
@@ -106,12 +108,24 @@ class RemoteClient:
             self._upload = upload
 
     def _run(self) -> None:
-        while not self._stop.wait(GONE_POLL_S if self._problem else self._poll_s):
+        while True:
+            self._wake.wait(GONE_POLL_S if self._problem else self._poll_s)
+            self._wake.clear()
+            if self._stop.is_set():
+                return
             try:
                 if self._problem:
                     self._attach()  # back again, perhaps a new process: its info anew
                 else:
-                    self._take_poll(self._send("gui_poll", self._timeout))
+                    with self._lock:
+                        asking, self._asking = self._asking, None
+                    try:
+                        args = {} if asking is None else {"asking": asking}
+                        self._take_poll(self._send("gui_poll", self._timeout, **args))
+                    except (ControlError, CommandRefused, ValueError):
+                        with self._lock:  # not delivered: said again by the next poll
+                            self._asking = asking if self._asking is None else self._asking
+                        raise
             except (ControlError, CommandRefused, ValueError) as e:
                 self._gone(e)
 
@@ -126,6 +140,7 @@ class RemoteClient:
 
     def close(self) -> None:
         self._stop.set()
+        self._wake.set()
         if self._thread is not None:
             self._thread.join(self._timeout + 1.0)
 
@@ -154,6 +169,11 @@ class RemoteClient:
         with self._lock:
             out, self._pending = self._pending, []
         return out
+
+    def set_asking(self, asking: bool) -> None:
+        with self._lock:
+            self._asking = asking
+        self._wake.set()  # the poll thread tells the recorder at once
 
     def upload_state(self) -> UploadView | None:
         with self._lock:

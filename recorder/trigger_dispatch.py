@@ -6,6 +6,13 @@ latency to the pedal, nor lose a stop because it crashed. Deleting the last epis
 are the window's to handle while one is attached (it asks before deleting, and quitting closes
 the window, not the recorder under it); with none attached they are done at once, as headless
 recording always did.
+
+While the window asks "delete?" every trigger action goes to it, so that the pedal alone answers:
+a second delete_last means Yes, a toggle (Page Down) means No, and the pedal never starts an
+episode behind an open question. The recorder enters that state itself the moment it hands
+delete_last to the window (no press can slip through before the window has drawn the question);
+the window ends it (`window_polled(asking=False)`) when the question closes, and a window that
+stops polling ends it too.
 """
 from __future__ import annotations
 
@@ -40,11 +47,15 @@ class TriggerDispatch:
         self._lock = threading.Lock()
         self._pending: deque[str] = deque(maxlen=max_pending)
         self._last_poll: float | None = None
+        self._asking = False  # the window has a question open: every action is its answer
         self.started = now()  # an idle recorder's grace before its first window counts from here
 
-    def window_polled(self) -> list[str]:
-        """A window looked: mark it attached and hand it the actions queued for it."""
+    def window_polled(self, asking: bool | None = None) -> list[str]:
+        """A window looked: mark it attached and hand it the actions queued for it. `asking`: the
+        window opened (True) or closed (False) a question; None leaves it as it is."""
         with self._lock:
+            if asking is not None:
+                self._asking = bool(asking)
             self._last_poll = self._now()
             out = list(self._pending)
             self._pending.clear()
@@ -61,10 +72,21 @@ class TriggerDispatch:
         with self._lock:
             return self._now() - (self._last_poll if self._last_poll is not None else self.started)
 
+    @property
+    def asking(self) -> bool:
+        return self._asking
+
     def dispatch(self, action: str) -> None:
-        if action in WINDOW_ACTIONS and self.window_attached():
-            with self._lock:
+        attached = self.window_attached()
+        with self._lock:
+            if not attached:
+                self._asking = False  # nobody is there to answer
+            to_window = attached and (action in WINDOW_ACTIONS or self._asking)
+            if to_window:
                 self._pending.append(action)
+                if action == "delete_last":
+                    self._asking = True
+        if to_window:
             self._report(f"{action}: passed to the window")
             return
         if action == "quit":

@@ -1,6 +1,7 @@
 """The control socket's commands for a collector window in another process (recorder/remote.py is
 that window's side): what the recorder is (`info`), its status with the trigger actions queued for
-the window (`gui_poll`), a trigger key pressed in the window (`key`), the newest camera frames
+the window (`gui_poll`; `asking`: true/false when the window opened/closed its delete question, so that the
+pedal answers it), a trigger key pressed in the window (`key`), the newest camera frames
 (`latest`), the live cube check (`tracking`) and the uploader's Retry now (`upload_retry`; the
 uploader's state rides on every `gui_poll` as `upload`, null when none is configured). A reply is
 one JSON line like every other; a 720p JPEG in base64 makes it ~200 KB, which the socket and
@@ -49,7 +50,8 @@ def recorder_info(recorder: Recorder, palm_rotations: dict[str, int] | None = No
 class WindowLink:
     """What the socket offers a window in another process: `on_key` presses a trigger key (the
     recorder's TriggerMap.press), `on_poll` marks the window attached and returns the actions
-    queued for it (TriggerDispatch.window_polled); `palm_rotations`, `trigger_keys` and `output`
+    queued for it (TriggerDispatch.window_polled; called with `asking=` when the window opened or closed
+    its delete question); `palm_rotations`, `trigger_keys` and `output`
     go into `info`. `upload` returns the uploader's state as a plain dict (recorder.messages.UploadView;
     it must not block: the recorder process keeps it ready) and `on_upload_retry` is its Retry
     now; both None when no uploader is configured (the recorder may not import uploader/)."""
@@ -69,7 +71,10 @@ def window_answer(recorder: Recorder, link: WindowLink, cmd: str, req: dict[str,
         info = recorder_info(recorder, link.palm_rotations, link.trigger_keys, link.output)
         return {"ok": True, "result": info.to_dict()}
     if cmd == "gui_poll":
-        pending = link.on_poll() if link.on_poll is not None else []
+        asking = req.get("asking")  # the window opened/closed its delete question (TriggerDispatch)
+        if asking is not None and not isinstance(asking, bool):
+            raise TypeError("asking must be true, false or absent")
+        pending = (link.on_poll() if asking is None else link.on_poll(asking=asking)) if link.on_poll is not None else []
         return {"ok": True, "result": None, "pending": pending, "session": recorder.session,
                 "status": recorder.status().to_dict(), "upload": _upload(link)}
     if cmd == "upload_retry":

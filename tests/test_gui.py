@@ -16,13 +16,13 @@ from typing import Callable, Iterator
 
 import pytest
 from PySide6.QtCore import Qt
-from PySide6.QtWidgets import QMessageBox
 
 from app.config import load_rig_config
 from app.gui import gui_settings
 from app.wiring import build_recorder
 from devices.clock import VirtualClock
 from tests.conftest import CONFIGS
+from ui.card import short_id
 from ui.main_window import MainWindow
 
 STEP_S = 0.1  # virtual seconds between redraws (the stale threshold is 0.5 s)
@@ -97,12 +97,13 @@ def _gui_on(config: str, tmp_path, qtbot) -> Iterator[MainWindow]:
             _run_until(qtbot, window, lambda: all(t.state == "ok" for t in window.tiles.tiles.values()), 5.0,
                        "every device tile OK")
             yield window
-            _commands_done(qtbot, window)  # nothing left waiting for time when closing waits for them
-            window.close()
+            if window.isVisible():  # not closed by the test itself
+                _commands_done(qtbot, window)  # nothing left waiting for time when closing waits for them
+                window.close()
             window = None
     finally:
         if window is not None:  # failed: detached now, so time runs free and a command in flight ends
-            window.close()
+            window.close_now()
         rec.close()
 
 
@@ -125,8 +126,10 @@ def test_start_stop_by_button_and_by_clicker_key(qtbot, gui):
     _commands_done(qtbot, gui)
     assert gui.indicator.recording is False and gui.start_stop.text() == "START"
     last = gui.client.recorder.status().last_episode
-    assert last is not None and f"Last: {last.episode_id}" in gui.last_label.text()
-    assert gui.counter.text().startswith("1 / 100 at Cafeteria")
+    assert last is not None and f"Last: {short_id(last.episode_id)}" in gui.last_label.text()
+    # 0.6 s is under the server's minimum: recorded and kept on disk, not counted toward the target.
+    assert gui.counter.text() == "0 / 100 at Cafeteria (+1 to delete)"
+    assert f"Will be rejected: too short ({last.duration_s:.1f} s). Press Page Up twice to delete." in gui.last_label.text()
     # The clicker: Page Down toggles (a bounce within the debounce time is ignored).
     qtbot.keyClick(gui, Qt.Key_PageDown)
     qtbot.keyClick(gui, Qt.Key_PageDown)  # the bounce: were it a second toggle, the episode would stop at once
@@ -157,11 +160,11 @@ def test_delete_last_asks_first_and_undo_restores(qtbot, gui):
     qtbot.mouseClick(gui.delete_button, Qt.LeftButton)
     box = gui.confirm_box
     assert box is not None and episode_id in box.text()
-    qtbot.mouseClick(box.button(QMessageBox.Cancel), Qt.LeftButton)
+    qtbot.mouseClick(box.no_button, Qt.LeftButton)
     _commands_done(qtbot, gui)  # a delete issued by Cancel would have finished before this
     assert gui.client.recorder.status().count_at_location == 1 and not gui.deleted and gui.confirm_box is None
     qtbot.mouseClick(gui.delete_button, Qt.LeftButton)
-    qtbot.mouseClick(gui.confirm_box.button(QMessageBox.Yes), Qt.LeftButton)
+    qtbot.mouseClick(gui.confirm_box.yes_button, Qt.LeftButton)
     _commands_done(qtbot, gui)
     assert gui.deleted == [episode_id]
     assert gui.client.recorder.status().count_at_location == 0

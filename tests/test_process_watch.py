@@ -21,7 +21,7 @@ import zarr
 from app.cli import main as cli_main
 from app.config import load_rig_config
 from app.wiring import simulate_rig
-from contract.manifest import Manifest, sha256_file
+from contract.manifest import sha256_file
 from recorder.store import EpisodeStore
 from tests.conftest import CONFIGS, REPO
 from tests.helpers import dexwild

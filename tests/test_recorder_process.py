@@ -26,6 +26,7 @@ from recorder.control import ControlError, send_command
 from recorder.lock import DataRootLock
 from recorder.remote import RemoteClient
 from tests.conftest import CONFIGS, REPO
+from ui.card import short_id
 from ui.main_window import MainWindow
 
 ENV = os.environ | {"QT_QPA_PLATFORM": "offscreen", "PYTHONUNBUFFERED": "1"}
@@ -144,7 +145,7 @@ def test_a_window_killed_while_recording_leaves_the_episode_recording_and_a_new_
     qtbot.mouseClick(window.start_stop, Qt.LeftButton)
     qtbot.waitUntil(lambda: window.indicator.recording is False, timeout=10000)
     assert read_manifest(partial.with_name(f"{second}.json")).status == "complete"
-    assert window.last_status.last_episode.episode_id == second and f"Last: {second}" in window.last_label.text()
+    assert window.last_status.last_episode.episode_id == second and f"Last: {short_id(second)}" in window.last_label.text()
     window.close()
 
     # Idle, and no window polls: the recorder the first window started ends by itself.

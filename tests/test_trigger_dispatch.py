@@ -130,3 +130,39 @@ def test_a_pedal_press_through_the_trigger_map_starts_and_stops_a_real_recorder(
         keys.press("page_up")  # a window polled just now (no virtual time passes for the monotonic clock)
         assert rec.status().deletable == episode and d.window_polled() == ["delete_last"]
     assert lines[0].startswith("toggle: started ") and lines[1].startswith("toggle: stopped ")
+
+
+def test_while_the_window_asks_every_action_is_its_answer_until_it_closes_the_question():
+    rig = Rig()
+    d = rig.dispatch()
+    d.window_polled()
+    d.dispatch("delete_last")  # handed to the window, which will ask: from now on it answers
+    assert d.asking
+    d.dispatch("toggle")  # Page Down = No: must not start an episode behind the question
+    assert rig.performed == [] and d.window_polled() == ["delete_last", "toggle"]
+    d.window_polled(asking=False)  # the question closed
+    d.dispatch("toggle")
+    assert rig.performed == ["toggle"]
+    d.window_polled(asking=True)  # a question opened by touch (the Delete last button)
+    d.dispatch("stop")
+    assert rig.performed == ["toggle"] and d.window_polled() == ["stop"]
+    rig.t += ATTACHED_S + 0.1  # the window went away with its question open: nobody answers
+    d.dispatch("toggle")
+    assert rig.performed == ["toggle", "toggle"] and not d.asking
+
+
+def test_the_window_asking_travels_on_gui_poll(tmp_path):
+    from recorder.window_commands import WindowLink, window_answer
+
+    rig = Rig()
+    d = rig.dispatch()
+    with virtual_recorder(load_rig_config(CONFIGS / "sim-single.yaml", tmp_path / "d")) as rec:
+        link = WindowLink(on_poll=d.window_polled)
+        window_answer(rec, link, "gui_poll", {"asking": True})
+        assert d.asking
+        window_answer(rec, link, "gui_poll", {})
+        assert d.asking, "a poll that says nothing leaves it"
+        window_answer(rec, link, "gui_poll", {"asking": False})
+        assert not d.asking
+        with pytest.raises(TypeError, match="asking must be"):
+            window_answer(rec, link, "gui_poll", {"asking": "yes"})

@@ -9,14 +9,10 @@ socket I/O and never waits for any.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
-from pathlib import Path
 
-from PySide6.QtCore import Qt, QTimer, Signal
+from PySide6.QtCore import QEvent, QObject, Qt, QTimer, Signal
 from PySide6.QtGui import QKeyEvent
 from PySide6.QtWidgets import (
-    QComboBox,
-    QDialog,
     QGridLayout,
     QGroupBox,
     QHBoxLayout,
@@ -30,52 +26,27 @@ from PySide6.QtWidgets import (
 
 from contract import topics
 from recorder.client import LocalClient, RecorderClient
-from recorder.disk import free_text
 from recorder.messages import RecorderStatus
 from recorder.recorder import Recorder
 from ui import style
+from ui.card import KEY_WORDS, card, delete_words, short_id
+from ui.banner_items import banner_items
 from ui.commands import CommandRunner
 from ui.previews import PreviewWorker
+from ui.questions import DISCARD, STOP_AND_SAVE, close_question, delete_question
+from ui.tracking_view import TrackingViewDialog
+from ui.session_combo import GuiSettings, SessionCombo, entry_problem, load_last_session
 from ui.upload_panel import UploadPanel
 from ui.widgets import Banners, DeviceTiles, ImageView, RecordingIndicator, TrackingPanel
 
 REFRESH_MS = 100
+NOTICE_S = 4.0  # a passing notice ("Stop first, then delete.") goes away by itself after this long
 _QT_KEYS = {
     Qt.Key_PageDown: "page_down", Qt.Key_PageUp: "page_up", Qt.Key_Space: "space", Qt.Key_Return: "enter",
     Qt.Key_Enter: "enter", Qt.Key_Escape: "esc", Qt.Key_Tab: "tab", Qt.Key_Up: "up", Qt.Key_Down: "down",
     Qt.Key_Left: "left", Qt.Key_Right: "right", Qt.Key_Home: "home", Qt.Key_End: "end",
     Qt.Key_MediaPlay: "media_play_pause", Qt.Key_MediaNext: "media_next", Qt.Key_MediaPrevious: "media_previous",
 }
-
-
-@dataclass(kw_only=True)
-class GuiSettings:
-    collectors: list[str]
-    locations: list[str]
-    tasks: list[str]
-    trigger_keys: dict[str, str]
-    debounce_s: float = 0.3
-    palm_rotations: dict[str, int] = field(default_factory=dict)  # palm image topic -> mounting rotation
-    session_file: Path | None = None  # where the last collector/location/task choice is remembered
-
-
-def load_last_session(path: Path | None) -> dict[str, str]:
-    try:
-        return json.loads(path.read_text()) if path else {}
-    except (OSError, ValueError):
-        return {}
-
-
-class TrackingViewDialog(QDialog):
-    def __init__(self, parent: QWidget) -> None:
-        super().__init__(parent)
-        self.setWindowTitle("Tracking camera")
-        lay = QVBoxLayout(self)
-        self.view = ImageView(640, 360)
-        lay.addWidget(self.view)
-        close = QPushButton("Close")
-        close.clicked.connect(self.close)
-        lay.addWidget(close)
 
 
 class MainWindow(QMainWindow):
@@ -96,10 +67,17 @@ class MainWindow(QMainWindow):
         self.palm_rotations = dict(info.palm_rotations or settings.palm_rotations)
         self.runner = CommandRunner(client, self)
         self.runner.done.connect(self._command_done)
-        self.previews = PreviewWorker(client, self.palm_rotations)
+        self.previews = PreviewWorker(client, self.palm_rotations, sides=tuple(info.sides))
         self.deleted: list[str] = []  # episodes this window moved to the trash, newest last (undo)
+        self.just_deleted = ""  # the card says "Deleted ..." until the next episode starts
+        self.notice = ""  # a passing notice, cleared by notice_timer
+        self.notice_timer = QTimer(self)
+        self.notice_timer.setSingleShot(True)
+        self.notice_timer.timeout.connect(self._clear_notice)
         self.command_error = ""
         self.confirm_box: QMessageBox | None = None
+        self.close_box: QMessageBox | None = None  # "close while recording?"
+        self._close_now = False  # closing without asking (the recorder ended, the app quits)
         self.tracking_view: TrackingViewDialog | None = None
         self.last_status: RecorderStatus | None = None
         self.setWindowTitle(f"DexWild recorder: {info.rig_id}")
@@ -118,13 +96,10 @@ class MainWindow(QMainWindow):
         self.refresh()
 
     # ---- layout ------------------------------------------------------------------------------
-    def _combo(self, items: list[str]) -> QComboBox:
-        c = QComboBox()
-        c.addItems(items)
-        c.setSizeAdjustPolicy(QComboBox.AdjustToMinimumContentsLengthWithIcon)
-        c.setMinimumContentsLength(6)
-        c.setFocusPolicy(Qt.NoFocus)  # keys belong to the clicker/pedal, not to widgets
-        c.currentTextChanged.connect(self._session_changed)
+    def _combo(self, what: str, items: list[str]) -> SessionCombo:
+        c = SessionCombo(what, items)
+        c.chosen.connect(self._session_changed)
+        c.view().installEventFilter(self)  # an open list takes the keys: the pedal's must still work
         return c
 
     def _button(self, text: str, slot) -> QPushButton:
@@ -138,13 +113,14 @@ class MainWindow(QMainWindow):
         root = QWidget()
         outer = QVBoxLayout(root)
         outer.setContentsMargins(8, 8, 8, 8)
-        self.banners = Banners()
-        outer.addWidget(self.banners)
+        # Banners lie over the top of the window (not in the layout): a problem shown must not push
+        # the buttons off an 800x480 screen.
+        self.banners = Banners(root)
 
         session = QHBoxLayout()
-        self.collector = self._combo(s.collectors)
-        self.location = self._combo(s.locations)
-        self.task = self._combo(s.tasks)
+        self.collector = self._combo("collector", s.collectors)
+        self.location = self._combo("location", s.locations)
+        self.task = self._combo("task", s.tasks)
         for combo, tip in ((self.collector, "Collector"), (self.location, "Location"), (self.task, "Task")):
             combo.setToolTip(tip)
             session.addWidget(combo, 1)
@@ -208,34 +184,78 @@ class MainWindow(QMainWindow):
         outer.addLayout(body, 1)
         self.setCentralWidget(root)
 
+    def _combos(self) -> tuple[SessionCombo, ...]:
+        return tuple(c for c in (getattr(self, "collector", None), getattr(self, "location", None),
+                                 getattr(self, "task", None)) if c is not None)
+
     def _apply_last_session(self) -> None:
         last = load_last_session(self.settings.session_file)
         for combo, key in ((self.collector, "collector"), (self.location, "location"), (self.task, "task")):
-            if last.get(key) in [combo.itemText(i) for i in range(combo.count())]:
-                combo.blockSignals(True)
-                combo.setCurrentText(last[key])
-                combo.blockSignals(False)
+            value = last.get(key)  # a name typed on screen last time is offered again
+            if isinstance(value, str) and entry_problem(value, combo.entries(), key) is None:
+                combo.set_entry(value)
         self._session_changed()
 
     def _take_recorder_session(self, st: RecorderStatus) -> None:
         """Show the recorder's collector, location and task (added to a list that lacks them)."""
         for combo, value in ((self.collector, st.collector), (self.location, st.location), (self.task, st.task)):
-            combo.blockSignals(True)
-            if value not in [combo.itemText(i) for i in range(combo.count())]:
-                combo.addItem(value)
-            combo.setCurrentText(value)
-            combo.blockSignals(False)
+            combo.set_entry(value)
 
     # ---- commands ----------------------------------------------------------------------------
     def _window_action(self, action: str) -> None:
-        """A trigger action the recorder left for the window (see recorder/trigger_dispatch.py)."""
+        """A trigger action the recorder left for the window (see recorder/trigger_dispatch.py):
+        while the delete question is open, delete_last answers Yes and any other action No."""
+        box = self.confirm_box
+        if box is not None:
+            if action == "delete_last":
+                box.done(QMessageBox.Yes)
+            elif action != "quit":
+                box.done(QMessageBox.No)
+                return
         if action == "quit":
             self.close()
         elif action == "delete_last":
-            self.ask_delete_last()
+            if box is None:
+                self.ask_delete_last()
+        else:  # held for the window while it asked (the question closed meanwhile): done now
+            self.runner.run(action)
+
+    def show_notice(self, text: str) -> None:
+        """A notice that goes away by itself (not a banner that stays until something succeeds)."""
+        self.notice = text
+        self.notice_timer.start(int(NOTICE_S * 1000))
+        self.refresh()
+
+    def _clear_notice(self) -> None:
+        self.notice = ""
+        self.refresh()
+
+    def eventFilter(self, obj: QObject, event: QEvent) -> bool:
+        """The delete question's keys: Enter and Space do nothing there (a keyboard's Enter would
+        answer without the collector meaning it); the other trigger keys are the pedal's, handled
+        as the recorder dispatches them (delete again: Yes; start/stop: No)."""
+        if event.type() == QEvent.KeyPress and obj in [c.view() for c in self._combos()]:
+            name = self._key_name(event)
+            if name is not None and name in self.trigger_keys:
+                for c in self._combos():
+                    c.hidePopup()  # the choice stays what it was; the pedal does what it always does
+                self.runner.press(name)
+                return True
+        if obj is self.confirm_box and event.type() == QEvent.KeyPress:
+            if event.key() in (Qt.Key_Return, Qt.Key_Enter, Qt.Key_Space):
+                return True
+            name = self._key_name(event)
+            if name is not None and name in self.trigger_keys:
+                self.runner.press(name)
+                return True
+        return super().eventFilter(obj, event)
+
+    @staticmethod
+    def _key_name(event: QKeyEvent) -> str | None:
+        return _QT_KEYS.get(event.key()) or (event.text().lower() if event.text().isprintable() and event.text() else None)
 
     def keyPressEvent(self, event: QKeyEvent) -> None:
-        name = _QT_KEYS.get(event.key()) or (event.text().lower() if event.text().isprintable() and event.text() else None)
+        name = self._key_name(event)
         if name is None or name not in self.trigger_keys:
             super().keyPressEvent(event)
             return
@@ -252,25 +272,40 @@ class MainWindow(QMainWindow):
 
         self.runner.call("session", apply)
 
+    def _key_words(self, action: str, fallback: str) -> str:
+        key = next((k for k, a in self.trigger_keys.items() if a == action), None)
+        return KEY_WORDS.get(key, key.upper()) if key else fallback
+
     def ask_delete_last(self) -> None:
         st = self.client.status()
-        if st.deletable is None:
-            self.command_error = "Nothing to delete: no episode recorded in this session (or recording now)."
+        if st.state == "recording":
+            self.client.set_asking(False)
+            self.show_notice("Stop first, then delete.")
             return
-        length = f" ({st.last_episode.duration_s:.1f} s)" if st.last_episode and st.last_episode.episode_id == st.deletable else ""
-        box = QMessageBox(QMessageBox.Warning, "Delete last episode",
-                          f"Delete episode {st.deletable}{length}?\nIt goes to the trash and can be restored.",
-                          QMessageBox.Yes | QMessageBox.Cancel, self)
-        box.setDefaultButton(QMessageBox.Cancel)
+        if st.deletable is None:
+            self.client.set_asking(False)
+            self.show_notice(f"Nothing to delete at {st.location}.")
+            return
+        last = st.last_episode
+        length = f" ({last.duration_s:.1f} s)" if last and last.episode_id == st.deletable else ""
+        # The pedal answers: its delete key again is Yes, its start/stop key is No (TriggerDispatch
+        # hands both to the window while it asks).
+        box = delete_question(self, st.deletable, length, self._key_words("delete_last", "tap"),
+                              self._key_words("toggle", "tap"))
+        box.installEventFilter(self)
         episode_id = st.deletable
         box.finished.connect(lambda result: self._delete_answered(result, episode_id))
         self.confirm_box = box
+        self.client.set_asking(True)
         box.open()  # not exec(): the window keeps redrawing while the question is open
 
     def _delete_answered(self, result: int, episode_id: str) -> None:
         self.confirm_box = None
+        self.client.set_asking(False)
         if result == QMessageBox.Yes and self.client.status().deletable == episode_id:
             self.runner.run("delete_last")
+        elif result != QMessageBox.Yes:
+            self.show_notice(f"Not deleted: {short_id(episode_id)} is kept.")
 
     def undo_delete(self) -> None:
         if self.deleted:
@@ -278,7 +313,7 @@ class MainWindow(QMainWindow):
 
     def show_tracking_view(self) -> None:
         if self.tracking_view is None:
-            self.tracking_view = TrackingViewDialog(self)
+            self.tracking_view = TrackingViewDialog(self, tuple(self.client.info.sides))
             self.tracking_view.finished.connect(self._tracking_view_closed)
         self.previews.tracking_enabled = True
         self.tracking_view.show()
@@ -289,12 +324,17 @@ class MainWindow(QMainWindow):
     def _command_done(self, action: str, ok: bool, text: str) -> None:
         if ok and action == "key" and not text:
             pass  # a key the recorder debounced: nothing happened, nothing to clear
+        elif ok and action == "close":
+            self.close_now()
+            return
         elif ok:
             self.command_error = ""
             if action == "delete_last":
                 self.deleted.append(text)
+                self.just_deleted = text
             elif action == "restore" and text in self.deleted:
                 self.deleted.remove(text)
+                self.just_deleted = ""
         else:
             self.command_error = text
         self.refresh()
@@ -320,55 +360,87 @@ class MainWindow(QMainWindow):
             combo.setEnabled(not recording)
         self.delete_button.setEnabled(st.deletable is not None)
         self.undo_button.setEnabled(bool(self.deleted) and not recording)
-        self.counter.setText(f"{st.count_at_location} / {st.episodes_target} at {st.location}")
-        last = st.last_episode
-        if last is not None:
-            shares = ", ".join(f"{s} {v:.0%}" for s, v in last.tracked_share.items() if v is not None)
-            self.last_label.setText(
-                f"Last: {last.episode_id}\n{last.duration_s:.1f} s, {last.status}"
-                + (f", cube tracked {shares}" if shares else "") + (f" ({last.stop_reason})" if last.stop_reason else "")
-            )
+        # Only episodes the verdict keeps count toward the target; the others are said beside it.
+        failing = st.count_at_location - st.passed_at_location
+        self.counter.setText(f"{st.passed_at_location} / {st.episodes_target} at {st.location}"
+                             + (f" (+{failing} to delete)" if failing > 0 else ""))
+        if recording:
+            self.just_deleted = ""
+        text, colour = card(st.last_episode, delete_words(self.trigger_keys), self.just_deleted)
+        if text != self.last_label.text():
+            self.last_label.setText(text)
+        sheet = f"color: {colour};" + (" font-weight: bold;" if colour == style.LOST else "")
+        if sheet != self.last_label.styleSheet():  # a new sheet re-polishes the widget: only on change
+            self.last_label.setStyleSheet(sheet)
         self.tiles.update_health(st.devices)
         if self.tracking is not None:
             self.tracking.update_state(st.tracking, recording)
         self._show_previews()
         self._show_upload()
         self.banners.set_banners(self._banner_items(st, gone))
+        self._place_banners()
+
+    def _place_banners(self) -> None:
+        self.banners.place_over(self.centralWidget())
+
+    def resizeEvent(self, event) -> None:
+        super().resizeEvent(event)
+        self._place_banners()
 
     def _show_previews(self) -> None:
         images = self.previews.images
         for topic, view in self.palm_views.items():
             if topic in images:
                 view.show_rgb(images[topic])
-        if self.tracking_view is not None and self.tracking_view.isVisible() and topics.TRACKING_IMAGE in images:
-            self.tracking_view.view.show_rgb(images[topics.TRACKING_IMAGE])
+        view = self.tracking_view
+        if view is not None and view.isVisible():
+            st = self.last_status
+            view.indicator.show_state(st is not None and st.state == "recording", st.elapsed_s if st else 0.0)
+            if topics.TRACKING_IMAGE in images:
+                view.view.show_rgb(images[topics.TRACKING_IMAGE])
+                view.show_cubes(self.previews.cubes)
 
     def _show_upload(self) -> None:
         self.upload_panel.show_view(self.client.upload_state())
 
     def _banner_items(self, st: RecorderStatus, gone: str = "") -> list[tuple[str, str]]:
-        if gone:  # alone: everything else shown is the recorder's state when it was last seen
-            return [(style.LOST, f"{gone[0].upper()}{gone[1:]}.")]
-        items: list[tuple[str, str]] = []
-        need = self.client.info.min_free_gb_to_start
-        if st.message.startswith("disk low") or st.free_gb < need:
-            items.append((style.LOST, f"The disk is almost full ({free_text(st.free_gb)}). Recording cannot go on: "
-                                      "upload or copy the episodes off this computer, then start again."))
-        for state, colour, what in (("disconnected", style.LOST, "disconnected"), ("stale", style.LOST, "not sending data")):
-            names = [style.human_name(d.name) for d in st.devices if d.state == state]
-            if names:  # one banner for all of them: several unplugged devices must not fill the screen
-                verb = "is" if len(names) == 1 else "are"
-                items.append((colour, f"{', '.join(names)} {verb} {what}. Check that it is switched on and its "
-                                      "cable is plugged in; it reconnects by itself."))
-        problem = self.command_error or (st.message if not st.message.startswith("disk low") else "")
-        if problem:
-            items.append((style.WARN, f"{problem[0].upper()}{problem[1:]}."))
-        if st.recovered:
-            items.append((style.IDLE, f"{len(st.recovered)} episode(s) were recovered after the recorder stopped unexpectedly."))
-        return items
+        return banner_items(st, self.client.info.min_free_gb_to_start, gone, self.notice, self.command_error)
+
+    def close_now(self) -> None:
+        """Close without asking (the recorder quit, or the program ends): a recording goes on."""
+        self._close_now = True
+        self.close()
+
+    def _ask_close(self, episode_id: str) -> None:
+        if self.close_box is not None:
+            return
+        box = close_question(self, episode_id)
+        box.finished.connect(lambda code: self._close_answered(code, episode_id))
+        self.close_box = box
+        box.open()
+
+    def _close_answered(self, code: int, episode_id: str) -> None:
+        self.close_box = None
+        if code not in (STOP_AND_SAVE, DISCARD):
+            return  # keep recording: nothing changes, the window stays
+
+        def stop_then() -> str:
+            stopped = str(self.client.perform("stop"))
+            if code == DISCARD and self.client.status().deletable == stopped == episode_id:
+                self.client.perform("delete_last")  # to the trash: `dexwild episodes restore` brings it back
+                return f"discarded {stopped}"
+            return f"saved {stopped}"
+
+        self.runner.call("close", stop_then)
 
     def closeEvent(self, event) -> None:
+        st = self.last_status
+        if not self._close_now and st is not None and st.state == "recording" and not self.client.problem():
+            event.ignore()  # the recorder would go on recording with nobody watching: ask
+            self._ask_close(st.episode_id or "")
+            return
         self.timer.stop()
+        self.notice_timer.stop()
         self.previews.stop()
         self.runner.shutdown()
         self.client.close()

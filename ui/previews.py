@@ -3,6 +3,10 @@
 The GUI thread only turns ready, small RGB arrays into pixmaps; fetching the frames (from the
 recorder in this process or over its control socket), JPEG decoding and drawing the detected
 markers on the tracking view happen here, a few times a second, at half size.
+
+The tracking view's outlines are found on the very frame shown (the same ArUco detection the
+recorder's live check runs), not taken from the recorder's last check: that check looks at
+another frame, so its corners sat beside a moving cube.
 """
 from __future__ import annotations
 
@@ -13,8 +17,11 @@ import numpy as np
 
 from contract import topics
 from contract.frames import upright
+from contract.wrist_cube import DICTIONARY, wrist_cube
 from recorder.client import RecorderClient
-from recorder.tracking_monitor import REDUCE
+
+EDGE_SHARE = 0.12  # a cube last seen this close to the frame's edge has left the view (not turned away)
+_GREEN, _YELLOW = (0, 230, 118), (255, 235, 59)
 
 
 def decode_rgb(jpeg: bytes, rotation: int = 0) -> np.ndarray | None:
@@ -26,8 +33,16 @@ def decode_rgb(jpeg: bytes, rotation: int = 0) -> np.ndarray | None:
 
 
 class PreviewWorker:
-    def __init__(self, client: RecorderClient, palm_rotations: dict[str, int], rate_hz: float = 8.0) -> None:
+    def __init__(self, client: RecorderClient, palm_rotations: dict[str, int], rate_hz: float = 8.0,
+                 sides: tuple[str, ...] = ()) -> None:
         self._client = client
+        self._ids = {s: set(wrist_cube(s).marker_ids) for s in sides}
+        params = cv2.aruco.DetectorParameters()
+        params.minMarkerDistanceRate = 0.05  # as the recorder's check: two adjacent cube faces both count
+        self._detector = cv2.aruco.ArucoDetector(cv2.aruco.getPredefinedDictionary(DICTIONARY), params)
+        # Per side, on the tracking frame shown: (seen, where it was last seen as a share of the
+        # frame (x, y), or None before it ever was). Replaced whole, read by the GUI thread.
+        self.cubes: dict[str, tuple[bool, tuple[float, float] | None]] = {s: (False, None) for s in sides}
         self._palm = dict(palm_rotations)  # topic -> mounting rotation
         self._period = 1.0 / rate_hz
         self.tracking_enabled = False  # set by the GUI while the tracking view is open
@@ -64,12 +79,31 @@ class PreviewWorker:
             self.images = images
 
     def _draw_markers(self, rgb: np.ndarray) -> np.ndarray:
-        tracking = self._client.tracking_state()
-        if tracking is None:
-            return rgb
-        # A stereo camera's right-eye markers are in full-frame pixels too (x from the eye width on).
-        for marker_id, corners in [*tracking.corners.items(), *tracking.corners_right.items()]:
-            pts = (np.array(corners) / REDUCE).astype(np.int32)
-            cv2.polylines(rgb, [pts], True, (0, 230, 118), 2, cv2.LINE_AA)
-            cv2.putText(rgb, str(marker_id), tuple(int(v) for v in pts[0]), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 235, 59), 2)
+        """Outline each detected face on this frame and name its hand (LEFT/RIGHT) beside the cube."""
+        corners, ids, _ = self._detector.detectMarkers(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY))
+        found = {} if ids is None else {int(i): c.reshape(4, 2) for i, c in zip(ids.ravel(), corners)}
+        h, w = rgb.shape[:2]
+        cubes = dict(self.cubes)
+        for side, side_ids in self._ids.items():
+            faces = [found[i] for i in found if i in side_ids]
+            if not faces:
+                cubes[side] = (False, cubes.get(side, (False, None))[1])
+                continue
+            for pts in faces:
+                cv2.polylines(rgb, [pts.astype(np.int32)], True, _GREEN, 2, cv2.LINE_AA)
+            allpts = np.concatenate(faces)
+            cx, cy = allpts.mean(axis=0)
+            cubes[side] = (True, (float(cx / w), float(cy / h)))
+            x, y = int(allpts[:, 0].min()), int(allpts[:, 1].min()) - 8
+            cv2.putText(rgb, side.upper(), (max(x, 0), max(y, 16)), cv2.FONT_HERSHEY_SIMPLEX, 0.7, _YELLOW, 2, cv2.LINE_AA)
+        self.cubes = cubes
         return rgb
+
+
+def cube_hint(seen: bool, last_at: tuple[float, float] | None) -> str:
+    """What to do about a cube the tracking camera does not see: left the view, or turned away."""
+    if seen:
+        return ""
+    if last_at is not None and min(last_at[0], last_at[1], 1 - last_at[0], 1 - last_at[1]) < EDGE_SHARE:
+        return "step back into view"
+    return "turn the wrist so the cube faces the camera"

@@ -40,8 +40,8 @@ class DeviceTile(QFrame):
         lay = QVBoxLayout(self)
         lay.setContentsMargins(6, 3, 6, 3)
         lay.setSpacing(0)
-        self.name_label = QLabel(style.human_name(name))
-        self.name_label.setWordWrap(True)
+        self.name_label = QLabel(style.tile_name(name))
+        self.setToolTip(style.human_name(name))
         self.setMaximumWidth(120)
         self.state_label = QLabel()
         self.rate_label = QLabel()
@@ -184,3 +184,13 @@ class Banners(QWidget):
             b.setStyleSheet(f"background: {colour};")
             self._lay.addWidget(b)
         self.setVisible(bool(items))
+
+    def place_over(self, root: QWidget) -> None:
+        """Lie over the top of `root` (not in its layout): a banner must not push the buttons off
+        an 800x480 screen."""
+        if not self.isVisible():
+            return
+        width = root.width() - 16
+        height = self._lay.heightForWidth(width) if self._lay.hasHeightForWidth() else self.sizeHint().height()
+        self.setGeometry(8, 8, width, height)
+        self.raise_()

@@ -6,6 +6,7 @@ import json
 from dataclasses import asdict, dataclass, field
 from typing import Literal
 
+from contract.quality import QualityThresholds
 from trainer.process.retarget import RetargetConfig
 from trainer.process.tracking import TrackingConfig
 from trainer.process.trajectory import OutlierConfig, check_ranges
@@ -18,15 +19,20 @@ DATASET_LEVEL = ("clip_percentiles", "smooth_sigma_steps", "wrist_smooth_window_
 
 @dataclass(kw_only=True)
 class FilterConfig:
-    """Why an episode is left out of the dataset (it always stays in the raw store)."""
+    """Why an episode is left out of the dataset (it always stays in the raw store). The first three
+    are the verdict the collector's window forecasts too (contract/quality.py holds the defaults)."""
 
-    min_tracked_share: float = 0.75  # DexWild: wrist tracked in at least 75% of the episode
-    min_duration_s: float = 2.0
-    max_glove_gap_s: float = 0.25  # a longer silence of the glove is a dropout
+    min_tracked_share: float = QualityThresholds.min_tracked_share
+    min_duration_s: float = QualityThresholds.min_duration_s
+    max_glove_gap_s: float = QualityThresholds.max_glove_gap_s
     min_motion_m: float = 0.03  # the wrist must move at least this far (path extent) in the episode
     # Tracking gaps are filled (linear + SLERP) up to this long; steps inside a longer gap are marked
     # invalid instead: a straight line across a second of hidden reaching is not a demonstration.
     max_fill_gap_s: float = 0.4
+
+    def thresholds(self) -> QualityThresholds:
+        return QualityThresholds(min_tracked_share=self.min_tracked_share, min_duration_s=self.min_duration_s,
+                                 max_glove_gap_s=self.max_glove_gap_s)
 
     def __post_init__(self) -> None:
         check_ranges(self, {"min_tracked_share": (0.0, 1.0), "min_duration_s": (0.0, 3600.0),

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from contract import quality
 from contract import topics as T
 from contract.samples import JointPositions, JpegImage, Pose, Skeleton
 from contract.hands import joint_names
@@ -153,8 +154,9 @@ def _process(reader: EpisodeReader, config: ProcessConfig, out: EpisodeOutcome) 
     duration = (end - start) / 1e9
     out.stats.update(embodiment=meta.embodiment, sides=sides, task=meta.task, collector=meta.collector,
                      location=meta.location, duration_s=round(duration, 3))
-    if duration < config.filters.min_duration_s:
-        return _reject(out, f"too short: {duration:.1f} s < {config.filters.min_duration_s} s")
+    th = config.filters.thresholds()  # the verdict shared with the collector's window (contract/quality.py)
+    if (short := quality.too_short(duration, th)):
+        return _reject(out, short)
     tracker = None
     if meta.embodiment == "human":
         rate = config.policy_hz * config.tracking.poses_per_step
@@ -172,8 +174,8 @@ def _process(reader: EpisodeReader, config: ProcessConfig, out: EpisodeOutcome) 
             tr = tracks[side]
             share = float(np.mean(tr.valid)) if len(tr.valid) else 0.0
             out.stats["tracked_share"][side] = round(share, 4)
-            if share < f.min_tracked_share:
-                out.reasons.append(f"wrist tracked in only {share:.0%} of the episode ({side}; needs {f.min_tracked_share:.0%})")
+            if (low := quality.poorly_tracked(side, share, th)):
+                out.reasons.append(low)
                 continue
             tracks[side], (t_pose, p_pose, q_pose) = wrist_poses(tr, config)  # outlier frames become gaps, filled
             poses[side] = (streams.retime_tracking(t_pose), p_pose, q_pose)
@@ -185,8 +187,8 @@ def _process(reader: EpisodeReader, config: ProcessConfig, out: EpisodeOutcome) 
                 continue
             t = np.asarray(streams.glove[side][0], np.int64)
             gap = float(np.max(np.diff(np.concatenate([[start], t, [end]])))) / 1e9
-            if gap > f.max_glove_gap_s:
-                out.reasons.append(f"glove dropouts: {gap:.2f} s without glove data ({side})")
+            if (dropout := quality.glove_dropout(side, gap, th)):
+                out.reasons.append(dropout)
                 continue
             res, summary = retarget_episode(np.stack(streams.glove[side][1]), config.hand, side, config.retarget)
             if summary["median_mm"] is None:
