@@ -56,3 +56,24 @@ def official_summary(path: Path):
 @pytest.fixture
 def rng() -> np.random.Generator:
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def cotraining_datasets(tmp_path_factory) -> dict[str, Path]:
+    """human-right and robot-right training datasets (zarr): 2 simulated episodes of 3 s each per
+    rig (~90 steps an episode), processed as `dexwild process` does; shared, read-only, by the
+    co-training tests (copy one before changing it)."""
+    from app.config import load_rig_config
+    from app.wiring import simulate_rig
+    from trainer.process.config import ProcessConfig
+    from trainer.process.runner import process_store
+    from trainer.store import RawStore
+
+    root = tmp_path_factory.mktemp("cotraining")
+    for config in ("sim-single.yaml", "sim-robot.yaml"):
+        simulate_rig(load_rig_config(CONFIGS / config, root / "recorded"), 2, 3.0)
+    RawStore(root / "store").import_recorder_data(root / "recorded")
+    summary = process_store(root / "store", ProcessConfig(), workers=0, progress=False)
+    assert len(summary.kept) == 4, summary.rejected
+    d = root / "store" / "datasets"
+    return {"human": d / "human-right.zarr", "robot": d / "robot-right.zarr"}

@@ -15,9 +15,6 @@ import torchvision.transforms.v2.functional as TF
 import zarr
 from scipy.spatial.transform import Rotation
 
-from app.config import load_rig_config
-from app.wiring import simulate_rig
-from tests.conftest import CONFIGS
 from trainer.data import (
     AugmentConfig,
     CoTrainingSampler,
@@ -34,24 +31,14 @@ from trainer.data.augment import adjust, decode_jpeg
 from trainer.data.normalize import Range
 from trainer.data.samples import Poses, action_chunks, sample_starts, state_rows
 from trainer.process import dataset as writer
-from trainer.process.config import ProcessConfig
-from trainer.process.runner import process_store
-from trainer.store import RawStore
 
 TA = 48
 
 
 @pytest.fixture(scope="module")
-def stores(tmp_path_factory) -> dict[str, Path]:
-    """human-right and robot-right datasets, 2 episodes of 3 s each (~90 steps an episode)."""
-    root = tmp_path_factory.mktemp("train_data")
-    for config in ("sim-single.yaml", "sim-robot.yaml"):
-        simulate_rig(load_rig_config(CONFIGS / config, root / "recorded"), 2, 3.0)
-    RawStore(root / "store").import_recorder_data(root / "recorded")
-    summary = process_store(root / "store", ProcessConfig(), workers=0, progress=False)
-    assert len(summary.kept) == 4, summary.rejected
-    d = root / "store" / "datasets"
-    return {"human": d / "human-right.zarr", "robot": d / "robot-right.zarr", "tmp": root}
+def stores(cotraining_datasets, tmp_path_factory) -> dict[str, Path]:
+    """human-right and robot-right datasets (tests/conftest.py), and a folder for changed copies."""
+    return {**cotraining_datasets, "tmp": tmp_path_factory.mktemp("train_data")}
 
 
 def _variant(stores, name: str, src: str = "robot") -> tuple[Path, zarr.Group]:

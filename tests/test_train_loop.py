@@ -17,14 +17,9 @@ import pytest
 import torch
 import yaml
 
-from app.config import load_rig_config
 from app.train import add_arguments, main
-from app.wiring import simulate_rig
 from tests.conftest import CONFIGS, REPO
 from trainer.data import DataError, DatasetSpec
-from trainer.process.config import ProcessConfig
-from trainer.process.runner import process_store
-from trainer.store import RawStore
 from trainer.train import (
     CheckpointError,
     TrainingError,
@@ -41,16 +36,9 @@ PYTHON = sys.executable
 
 
 @pytest.fixture(scope="module")
-def datasets(tmp_path_factory) -> dict[str, Path]:
-    """robot-right and human-right datasets, 2 episodes of 3 s each."""
-    root = tmp_path_factory.mktemp("train_loop")
-    for config in ("sim-single.yaml", "sim-robot.yaml"):
-        simulate_rig(load_rig_config(CONFIGS / config, root / "recorded"), 2, 3.0)
-    RawStore(root / "store").import_recorder_data(root / "recorded")
-    summary = process_store(root / "store", ProcessConfig(), workers=0, progress=False)
-    assert len(summary.kept) == 4, summary.rejected
-    d = root / "store" / "datasets"
-    return {"robot": d / "robot-right.zarr", "human": d / "human-right.zarr"}
+def datasets(cotraining_datasets) -> dict[str, Path]:
+    """robot-right and human-right datasets (tests/conftest.py)."""
+    return cotraining_datasets
 
 
 def _config(datasets, out: Path, **kw):
