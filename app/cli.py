@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import logging
@@ -251,12 +252,6 @@ def cmd_devices(args: argparse.Namespace) -> int:
     return devices_list(args)
 
 
-def cmd_calibrate(args: argparse.Namespace) -> int:
-    from app.calibrate import main as calibrate
-
-    return calibrate(args)
-
-
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="dexwild", description="DexWild field recorder and tools")
     p.add_argument("-v", "--verbose", action="store_true", help="log more")
@@ -334,29 +329,17 @@ def build_parser() -> argparse.ArgumentParser:
     dv.add_argument("--json", action="store_true", help="print one JSON object")
     dv.set_defaults(func=cmd_devices)
 
-    from app.calibrate import add_arguments as calibrate_arguments
-
-    cb = sub.add_parser("calibrate", help="camera intrinsics from a recorded ChArUco board sequence")
-    calibrate_arguments(cb)
-    cb.set_defaults(func=cmd_calibrate)
-
-    from app.upload import add_arguments as upload_arguments, main as upload_main
-
-    up = sub.add_parser("upload", help="send finished episodes to the ingest server (resumable, verified)")
-    upload_arguments(up)
-    up.set_defaults(func=upload_main)
-
-    from app.serve import add_arguments as serve_arguments, main as serve_main
-
-    sv = sub.add_parser("serve", help="the ingest server: receives episodes from the uploaders (tus)")
-    serve_arguments(sv)
-    sv.set_defaults(func=serve_main)
-
-    from app.train import add_arguments as train_arguments, main as train_main
-
-    tr = sub.add_parser("train", help="co-train a policy on human + robot datasets (docs/TRAINING.md)")
-    train_arguments(tr)
-    tr.set_defaults(func=train_main)
+    # Subcommands whose module brings its own arguments and main (app/<name>.py).
+    for name, text in (
+        ("calibrate", "camera intrinsics from a recorded ChArUco board sequence"),
+        ("upload", "send finished episodes to the ingest server (resumable, verified)"),
+        ("serve", "the ingest server: receives episodes from the uploaders (tus)"),
+        ("train", "co-train a policy on human + robot datasets (docs/TRAINING.md)"),
+    ):
+        mod = importlib.import_module(f"app.{name}")
+        sp = sub.add_parser(name, help=text)
+        mod.add_arguments(sp)
+        sp.set_defaults(func=mod.main)
     return p
 
 

@@ -130,6 +130,11 @@ class IngestServer:
                          {"WWW-Authenticate": 'Bearer realm="dexwild"'})
         return device
 
+    def _owned_upload(self, request: Request, upload_id: str) -> Upload | Response:
+        """The upload a /files/<id> request names, if the requesting device made it; or the refusal."""
+        device = self._device(request)
+        return device if isinstance(device, Response) else self._upload(upload_id, device)
+
     def _upload(self, upload_id: str, device: str) -> Upload | Response:
         upload = self.uploads.get(upload_id) if UPLOAD_ID.fullmatch(upload_id) else None
         if upload is None or upload.info.device != device:  # another device's upload is none of its business
@@ -188,10 +193,7 @@ class IngestServer:
         return ""
 
     async def head(self, request: Request, upload_id: str) -> Response:
-        device = self._device(request)
-        if isinstance(device, Response):
-            return device
-        upload = self._upload(upload_id, device)
+        upload = self._owned_upload(request, upload_id)
         if isinstance(upload, Response):
             return upload
         return _text(200, headers={"Upload-Offset": str(upload.durable_offset), "Upload-Length": str(upload.info.length),
@@ -199,10 +201,7 @@ class IngestServer:
                                    "Upload-Metadata": upload.info.metadata_header})
 
     async def terminate(self, request: Request, upload_id: str) -> Response:
-        device = self._device(request)
-        if isinstance(device, Response):
-            return device
-        upload = self._upload(upload_id, device)
+        upload = self._owned_upload(request, upload_id)
         if isinstance(upload, Response):
             return upload
         async with self._writing(upload) as got:
@@ -235,10 +234,7 @@ class IngestServer:
             upload.write_lock.release()
 
     async def patch(self, request: Request, upload_id: str) -> Response:
-        device = self._device(request)
-        if isinstance(device, Response):
-            return device
-        upload = self._upload(upload_id, device)
+        upload = self._owned_upload(request, upload_id)
         if isinstance(upload, Response):
             return upload
         if request.headers.get("content-type", "").split(";")[0].strip().lower() != OCTET_STREAM:

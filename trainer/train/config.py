@@ -1,7 +1,7 @@
 """The training config: data, policy, optimizer, schedule, EMA, validation, checkpoints (docs/TRAINING.md "Training").
 
 Loaded from YAML by yamlconfig (one-line `file:line: field: problem` errors). Defaults are the paper's
-(Table of hyperparameters, /work/shared/DESIGN.md "Policy defaults"): AdamW lr 3e-4, betas (0.95, 0.999),
+(Table of hyperparameters, DESIGN.md of the project brief, "Policy defaults"): AdamW lr 3e-4, betas (0.95, 0.999),
 cosine schedule with 2000 warmup steps, 70000 steps, batch 256 (the data section's `batch_size`).
 Relative paths in the file (datasets, out, encoder weights) are relative to the file's folder, as in
 the rig configs, so a config works from any working directory.
