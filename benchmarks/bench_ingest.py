@@ -11,8 +11,10 @@ the sha256 must be read back from disk).
     .venv/bin/python benchmarks/bench_ingest.py [--episodes 20] [--episode-mb 50] [--big-mb 500]
         [--chunk-mb 16] [--http httptools|h11] [--repeat 3] [--dir /tmp]
 
-The client is a minimal tus client on http.client here (not uploader/), so the figures are the
-server's. httptools (the server extra's HTTP parser, which `dexwild serve` uses) is the default;
+The tus variants use our uploader's client (uploader/tus.py) exactly as `dexwild upload` sends an
+episode (manifest, MCAP, then the server's word that it is stored), with and without per-chunk
+sha256 checksums (`chunk_checksum`, off by default); the PUT baseline is http.client streaming the
+same files. Client CPU is this process's. The last-byte timing uses a minimal client. httptools (the server extra's HTTP parser, which `dexwild serve` uses) is the default;
 `--http h11` measures uvicorn's pure-Python parser.
 """
 from __future__ import annotations
@@ -197,8 +199,9 @@ def sha_of(path: Path) -> str:
 
 # ---- the runs ------------------------------------------------------------------------------------
 
-def run_put(server: ServerProcess, episodes) -> tuple[float, float, int]:
-    cpu0, t0 = server.cpu_s(), time.perf_counter()
+def run_put(server: ServerProcess, episodes) -> tuple[float, float, float, int]:
+    """(wall s, server CPU s, client CPU s, bytes)."""
+    cpu0, t0, c0 = server.cpu_s(), time.perf_counter(), time.process_time()
     total = 0
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=600, blocksize=BLOCK)
     for mcap, manifest, _ in episodes:
@@ -209,23 +212,30 @@ def run_put(server: ServerProcess, episodes) -> tuple[float, float, int]:
             assert status == 204, (status, body)
             total += size
     conn.close()
-    return time.perf_counter() - t0, server.cpu_s() - cpu0, total
+    return time.perf_counter() - t0, server.cpu_s() - cpu0, time.process_time() - c0, total
 
 
-def run_tus(server: ServerProcess, episodes, chunk: int, checksum: bool, tag: str) -> tuple[float, float, int]:
-    cpu0, t0 = server.cpu_s(), time.perf_counter()
+def run_tus(server: ServerProcess, episodes, chunk: int, checksum: bool, tag: str) -> tuple[float, float, float, int]:
+    """Our uploader's tus client (uploader/tus.py), as `dexwild upload` sends: manifest, MCAP, then the
+    server's word that the episode is stored (verified). (wall s, server CPU s, client CPU s, bytes)."""
+    from uploader.tus import Source, TusClient
+
+    cpu0, t0, c0 = server.cpu_s(), time.perf_counter(), time.process_time()
     total = 0
-    conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=600, blocksize=BLOCK)
+    client = TusClient(f"http://127.0.0.1:{server.port}", TOKEN, chunk_bytes=chunk, chunk_checksum=checksum)
     for mcap, manifest, sha in episodes:
         episode_id = f"{mcap.stem}-{tag}"
         m_copy = _renamed_manifest(manifest, episode_id)
-        m_sha = sha_of(m_copy)
-        tus_send(server.port, conn, episode_id, "manifest", m_copy, m_sha, chunk, checksum)
-        _, h, _ = tus_send(server.port, conn, episode_id, "mcap", _linked(mcap, episode_id), sha, chunk, checksum)
-        assert h.get("dexwild-episode-state") == "stored", h
-        total += mcap.stat().st_size + m_copy.stat().st_size
-    conn.close()
-    return time.perf_counter() - t0, server.cpu_s() - cpu0, total
+        for role, path, digest in (("manifest", m_copy, sha_of(m_copy)), ("mcap", _linked(mcap, episode_id), sha)):
+            with Source(path) as source:
+                length = source.size()
+                meta = {"episode_id": episode_id, "role": role, "sha256": digest, "filename": path.name,
+                        "collector": "bench", "location": "loopback", "task": "upload"}
+                client.upload(client.create(length, meta).url, source, length)
+            total += length
+        assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id
+    client.close()
+    return time.perf_counter() - t0, server.cpu_s() - cpu0, time.process_time() - c0, total
 
 
 def _linked(mcap: Path, episode_id: str) -> Path:
@@ -300,20 +310,21 @@ def main() -> None:
         server = ServerProcess(root / "store", args.http).start()
         try:
             variants = {"PUT (baseline)": lambda k: run_put(server, episodes),
-                        "tus, sha256 per chunk": lambda k: run_tus(server, episodes, chunk, True, f"ck{k}"),
-                        "tus, no chunk checksum": lambda k: run_tus(server, episodes, chunk, False, f"nock{k}")}
-            results: dict[str, list[tuple[float, float]]] = {name: [] for name in variants}
+                        "tus, chunk_checksum: true": lambda k: run_tus(server, episodes, chunk, True, f"ck{k}"),
+                        "tus (default)": lambda k: run_tus(server, episodes, chunk, False, f"nock{k}")}
+            results: dict[str, list[tuple[float, float, float]]] = {name: [] for name in variants}
             for k in range(args.repeat):  # in turn, so that a busy moment of the machine hits all alike
                 for name, run in variants.items():
-                    wall, cpu, total = run(k)
-                    results[name].append((total / wall / MB, cpu / (total / 1e9)))
+                    wall, cpu, client_cpu, total = run(k)
+                    results[name].append((total / wall / MB, cpu / (total / 1e9), client_cpu / (total / 1e9)))
                 shutil.rmtree(root / "store" / "raw", ignore_errors=True)  # keep the disk use flat
-            rates = {name: float(np.median([r for r, _ in rows])) for name, rows in results.items()}
+            rates = {name: float(np.median([r[0] for r in rows])) for name, rows in results.items()}
             base = rates["PUT (baseline)"]
-            print(f"{'variant':26s} {'MB/s':>8s} {'x PUT':>6s} {'server CPU-s/GB':>16s}   (median of {args.repeat})")
+            print(f"{'variant':26s} {'MB/s':>8s} {'x PUT':>6s} {'server CPU-s/GB':>16s} {'client CPU-s/GB':>16s}"
+                  f"   (median of {args.repeat}; per run: " + " ".join(f"{r[0] / base:.2f}" for r in results["tus (default)"]) + " x PUT)")
             for name, rows in results.items():
-                cpu_gb = float(np.median([c for _, c in rows]))
-                print(f"{name:26s} {rates[name]:8.0f} {rates[name] / base:6.2f} {cpu_gb:16.2f}")
+                cpu_gb, client_gb = (float(np.median([r[i] for r in rows])) for i in (1, 2))
+                print(f"{name:26s} {rates[name]:8.0f} {rates[name] / base:6.2f} {cpu_gb:16.2f} {client_gb:16.2f}")
             plain = last_byte_to_stored(server, big, chunk, restart=False)
             print(f"{args.big_mb:g} MB episode, last byte sent -> 'stored' answer: {plain * 1000:.0f} ms")
             after = last_byte_to_stored(server, big, chunk, restart=True)

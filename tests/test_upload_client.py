@@ -131,6 +131,30 @@ def test_paused_while_recording_and_by_hand(tmp_path, server):
     assert eid in stored_files(server.store)
 
 
+def test_a_recording_that_starts_mid_chunk_pauses_the_upload_there(tmp_path, server):
+    """A large chunk does not run on under a new recording: it ends within a second, the server keeps
+    the bytes it received (no chunk checksum), and after the recording the upload goes on from there."""
+    root = tmp_path / "data"
+    eid = make_episode(root, 1, 2_000_000)  # one chunk, 4 s at 0.5 MB/s
+    recording = threading.Event()
+    up = Uploader(root, config(tmp_path, server.url, chunk_mib=16, bandwidth_limit_mbps=4), recording.is_set)
+    up.start()
+    try:
+        assert wait_for(lambda: up._client is not None and up._client.bytes_sent > 400_000, 10)
+        recording.set()
+        time.sleep(2.0)  # past the once-a-second check
+        sent = up._client.bytes_sent
+        time.sleep(0.5)
+        assert up._client.bytes_sent == sent < 2_000_000, "the chunk went on under the recording"
+        assert up.state().paused == "recording"
+        recording.clear()
+        assert wait_for(lambda: up.state().done == 1, 20), up.state()
+        assert up._client.bytes_sent < 2_000_000 + 2 * 2**18  # resumed where the server was, not from 0
+    finally:
+        up.stop()
+    assert stored_files(server.store) == {eid: sha_of(root, eid)}
+
+
 def test_worker_thread_runs_at_lower_priority_than_the_process(tmp_path):
     seen = {}
 

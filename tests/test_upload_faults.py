@@ -41,21 +41,24 @@ def test_connection_dropped_or_stalled_mid_chunk_backs_off_and_resumes(tmp_path,
 
 
 def test_byte_flipped_in_transit_is_resent_never_stored_corrupt(tmp_path, server, proxy):
+    """With chunk checksums (chunk_checksum: true): the damaged chunk comes back 460 and only it goes again."""
     root = tmp_path / "data"
     eid = make_episode(root, 1, 2_500_000)
     proxy.arm("flip", int(1.3 * MiB))
-    run(Uploader(root, config(tmp_path, proxy.url)))
+    run(Uploader(root, config(tmp_path, proxy.url, chunk_checksum=True)))
     assert proxy.fired.is_set() and proxy.checksum_refusals == 1  # the chunk came back 460, was sent again
     assert stored_files(server.store) == {eid: sha_of(root, eid)}
 
 
-def test_byte_flipped_without_checksums_is_rejected_then_sent_again_whole(tmp_path, server, proxy):
-    """As against tusd (no checksum extension): only the final sha256 finds it; the episode goes again."""
+@pytest.mark.parametrize("how", ["server without checksums", "client default"])
+def test_byte_flipped_without_checksums_is_rejected_then_sent_again_whole(tmp_path, server, proxy, how):
+    """Without chunk checksums (our default; or against tusd, which lacks the extension): the episode's
+    sha256 finds it at completion, the episode is refused and goes again."""
     root = tmp_path / "data"
     eid = make_episode(root, 1, 2_500_000)
-    proxy.hide_checksum = True
+    proxy.hide_checksum = how == "server without checksums"
     proxy.arm("flip", int(1.3 * MiB))
-    up = Uploader(root, config(tmp_path, proxy.url))
+    up = Uploader(root, config(tmp_path, proxy.url, chunk_checksum=how == "server without checksums"))
     run(up)
     assert proxy.fired.is_set() and b"Upload-Checksum" not in proxy.seen, (up.state(), proxy.sent)
     assert stored_files(server.store) == {eid: sha_of(root, eid)}

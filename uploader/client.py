@@ -182,7 +182,8 @@ class Uploader:
         c = self.config
         limiter = TokenBucket(c.bandwidth_bytes_per_s) if c.bandwidth_bytes_per_s else None
         return TusClient(c.server_url, token, connect_timeout_s=c.connect_timeout_s, read_timeout_s=c.read_timeout_s,
-                         chunk_bytes=c.chunk_bytes, limiter=limiter, ca_file=c.ca_file)
+                         chunk_bytes=c.chunk_bytes, limiter=limiter, ca_file=c.ca_file,
+                         chunk_checksum=c.chunk_checksum)
 
     def _read_token(self) -> str:
         path = self.config.token_file
@@ -265,9 +266,13 @@ class Uploader:
             log.exception("recording probe failed")
             return False
 
+    def _pause_now(self) -> bool:
+        """Within a chunk, once a second: shutdown, pause or a recording ends it there."""
+        return self._stop.is_set() or self._user_paused or self._is_recording()
+
     def _keep_going(self) -> bool:
         """Between two chunks: stop for shutdown, pause or a recording; answer due verifications."""
-        if self._stop.is_set() or self._user_paused or self._is_recording():
+        if self._pause_now():
             return False
         self._poll_verifications()
         return True
@@ -371,7 +376,7 @@ class Uploader:
                 url = created.url
                 self.queue.update(entry.episode_id, **{url_field: url})  # durable before any byte goes
             try:
-                self._client.upload(url, source, length, progress, self._keep_going)
+                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now)
                 return False
             except TusError as e:
                 if e.kind != GONE:

@@ -3,8 +3,9 @@
 Why our own and not tuspy (issue 12): tuspy has no request timeouts, holds each chunk in memory with
 the whole file as its default chunk, and fingerprints uploads by the first 64 KiB plus the size. Here
 every request has a connect and a per-operation read timeout, a PATCH body is streamed from the file
-in small pieces (a chunk is read twice, once for its checksum and once to send, so no chunk is held
-in memory), and resuming goes by the upload URL the durable queue keeps, never a fingerprint.
+in small pieces (with per-chunk checksums a chunk is read twice, once for its checksum and once to
+send, so no chunk is held in memory), and resuming goes by the upload URL the durable queue keeps,
+never a fingerprint.
 http.client keeps the device side free of another dependency and lets the token bucket sit between
 the file and the socket.
 
@@ -35,6 +36,7 @@ __all__ = ["Created", "Interrupted", "Source", "TokenBucket", "TusClient", "TusE
 TUS_VERSION = "1.0.0"
 PIECE = 256 * 1024  # what is read from the file and handed to the socket at once
 MAX_REPLY = 1 << 20  # a reply body bigger than this is not one of ours (episode JSON is < 1 KB)
+PAUSE_CHECK_S = 1.0  # how often pause_now() is asked while a chunk goes out (a data-root scan)
 MAX_CHECKSUM_RETRIES = 5  # the same chunk refused this often in a row: the file changes under us
 
 # TusError kinds. transient: wait (backoff) and try again; the others need something to change.
@@ -62,7 +64,8 @@ class TusError(Exception):
 
 
 class Interrupted(Exception):
-    """keep_going() said stop (pause, shutdown) between two chunks; the offset is where the server has it."""
+    """keep_going() said stop (pause, shutdown) between two chunks, or pause_now() within one; the
+    offset is where the server has it (a cut chunk without checksum: the bytes it received)."""
 
 
 class TokenBucket:
@@ -177,7 +180,8 @@ class TusClient:
     """Requests to one tus server. Not thread-safe: one worker thread owns it."""
 
     def __init__(self, server_url: str, token: str, *, connect_timeout_s: float = 10.0, read_timeout_s: float = 60.0,
-                 chunk_bytes: int = 8 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None) -> None:
+                 chunk_bytes: int = 8 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None,
+                 chunk_checksum: bool = False) -> None:
         self.base = server_url.rstrip("/") + "/"
         self.files_url = urljoin(self.base, "files/")
         self.token = token
@@ -186,6 +190,7 @@ class TusClient:
         self.chunk_bytes = chunk_bytes
         self.limiter = limiter
         self.ca_file = ca_file
+        self.chunk_checksum = chunk_checksum  # wanted; used only when the server offers sha256
         self.bytes_sent = 0  # PATCH body bytes handed to the socket, for figures
         self._origin = self._origin_of(self.base)
         self._conn: http.client.HTTPConnection | None = None
@@ -265,8 +270,9 @@ class TusClient:
         raise e  # not a network problem: a bug, let it show
 
     def _request(self, method: str, url: str, headers: dict[str, str] | None = None, source: Source | None = None,
-                 offset: int = 0, n: int = 0) -> tuple[int, dict[str, str], bytes]:
-        """One request (body: `n` bytes of `source` from `offset`); (status, lower-case headers, body)."""
+                 offset: int = 0, n: int = 0, pause_now: Callable[[], bool] | None = None) -> tuple[int, dict[str, str], bytes]:
+        """One request (body: `n` bytes of `source` from `offset`); (status, lower-case headers, body).
+        pause_now() is asked while the body goes out; True ends the request there (Interrupted)."""
         if not self.owns(url):
             raise TusError(f"the server pointed to {url}, which is not {self.base}: not sending the token there", REFUSED)
         p = urlsplit(url)
@@ -283,7 +289,12 @@ class TusClient:
             sent_error: BaseException | None = None
             if source is not None and n:
                 try:
+                    asked = time.monotonic()
                     for piece in source.pieces(offset, n):
+                        if pause_now is not None and time.monotonic() - asked >= PAUSE_CHECK_S:
+                            asked = time.monotonic()
+                            if pause_now():
+                                raise Interrupted()
                         if self.limiter is not None:
                             self.limiter.take(len(piece))
                         conn.send(piece)
@@ -301,8 +312,8 @@ class TusClient:
             if resp.will_close or sent_error is not None or not resp.isclosed():
                 self.close()  # not reusable: closed by the server, or a body left unread
             return resp.status, reply_headers, body
-        except TusError:
-            self.close()
+        except (TusError, Interrupted):
+            self.close()  # mid-body: the server keeps what it received (chunk without checksum)
             raise
         except (OSError, http.client.HTTPException) as e:
             self.close()
@@ -323,7 +334,7 @@ class TusClient:
             raise TusError(f"the server speaks tus {headers.get('tus-version')}, not {TUS_VERSION}", REFUSED)
         extensions = {e.strip() for e in headers.get("tus-extension", "").split(",")}
         algorithms = {a.strip().lower() for a in headers.get("tus-checksum-algorithm", "").split(",")}
-        self._checksum = "checksum" in extensions and "sha256" in algorithms
+        self._checksum = self.chunk_checksum and "checksum" in extensions and "sha256" in algorithms
         return headers
 
     @property
@@ -363,7 +374,7 @@ class TusClient:
             raise TusError(f"the server says offset {offset}", REFUSED, status)
         return offset, length
 
-    def patch(self, url: str, offset: int, source: Source, n: int) -> int:
+    def patch(self, url: str, offset: int, source: Source, n: int, pause_now: Callable[[], bool] | None = None) -> int:
         """Send `n` bytes of `source` at `offset`; the new offset the server reports."""
         headers = {"Content-Type": "application/offset+octet-stream", "Upload-Offset": str(offset)}
         if self.checksums:
@@ -371,7 +382,7 @@ class TusClient:
             for piece in source.pieces(offset, n):
                 h.update(piece)
             headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
-        status, reply, body = self._request("PATCH", url, headers, source, offset, n)
+        status, reply, body = self._request("PATCH", url, headers, source, offset, n, pause_now)
         if status not in (200, 204):
             raise _status_error(status, body, reply, "sending a chunk")
         try:
@@ -383,10 +394,11 @@ class TusClient:
         return new
 
     def upload(self, url: str, source: Source, length: int, on_progress: Callable[[int], None] | None = None,
-               keep_going: Callable[[], bool] | None = None) -> None:
+               keep_going: Callable[[], bool] | None = None, pause_now: Callable[[], bool] | None = None) -> None:
         """Send the rest of `source` to the upload at `url`, from the offset the server has.
 
-        Raises TusError (GONE: create a new upload), Interrupted when keep_going() turns False."""
+        keep_going() is asked between chunks, pause_now() once a second within one.
+        Raises TusError (GONE: create a new upload), Interrupted when either says stop."""
         offset, server_length = self.head(url)
         if server_length is not None and server_length != length:
             raise TusError(f"the upload at the server is {server_length} bytes long, the file {length}", GONE)
@@ -400,7 +412,7 @@ class TusClient:
                 raise Interrupted()
             n = min(self.chunk_bytes, length - offset)
             try:
-                offset = self.patch(url, offset, source, n)
+                offset = self.patch(url, offset, source, n, pause_now)
                 refused = 0
             except TusError as e:
                 if e.status == 409 or e.kind == CHECKSUM:  # out of step or damaged: ask where it is, go on
