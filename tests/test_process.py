@@ -2,7 +2,9 @@
 write datasets, report; bad files, Ray vs serial, incremental reruns."""
 from __future__ import annotations
 
+import os
 import shutil
+import signal
 from pathlib import Path
 
 import cv2
@@ -140,6 +142,32 @@ def test_two_ray_workers_equal_the_serial_run(processed, tmp_path):
             np.testing.assert_array_equal(a["data"][key][:], b["data"][key][:])
         for cam in a.attrs["cameras"]:
             np.testing.assert_array_equal(a["images"][cam]["data"][:], b["images"][cam]["data"][:])
+
+
+def test_a_worker_that_dies_on_one_episode_rejects_only_that_one(processed, tmp_path):
+    """A Ray worker killed by the OS (a segfault, the OOM killer) on one episode: that episode is
+    rejected with the reason for this run, uncached (the next run tries it again), the others are
+    processed; before, the run raised and no dataset was built."""
+    from trainer.process.runner import _run_parallel, _cached, run_one
+
+    store, serial = processed
+    episodes = [e for e in RawStore(store).episodes() if serial.outcomes[e.episode_id]["status"] == "kept"][:2]
+    victim = episodes[1].episode_id
+
+    def dies_on_victim(path, episode_id, *rest):
+        if episode_id == victim:
+            os.kill(os.getpid(), signal.SIGKILL)
+        return run_one(path, episode_id, *rest)
+
+    work = tmp_path / "work"
+    work.mkdir()
+    results = {r["episode_id"]: r for r in _run_parallel(episodes, ProcessConfig(), work, 2, None, lambda: None,
+                                                         task_fn=dies_on_victim)}
+    assert set(results) == {e.episode_id for e in episodes}
+    assert results[victim]["status"] == "rejected" and "processing crashed" in results[victim]["reasons"][0]
+    assert all(r["status"] == "kept" for eid, r in results.items() if eid != victim), results
+    assert _cached(work, episodes[1]) is None  # tried again next run
+    assert _cached(work, episodes[0]) is not None
 
 
 def test_import_verifies_checksums_and_is_idempotent(recorded, tmp_path):

@@ -34,6 +34,8 @@ WORK, DATASETS, REPORT = "work", "datasets", "report"
 # Bumped when what a cached record holds changes (2: truth figures with counts, <id>.truth.npz),
 # so a rerun reprocesses episodes cached by an older version instead of mixing record layouts.
 CACHE_VERSION = 2
+# Cached under these instead of the file's sha256: never fresh, so the next run processes them again.
+DAMAGED, CRASHED = "damaged", "crashed"
 TRUTH_SUFFIX = ".truth.npz"  # the truth at an episode's policy steps (fidelity.episode_truth)
 
 
@@ -105,7 +107,7 @@ def run_one(path: str, episode_id: str, sha256: str, config: ProcessConfig, work
     damage = _damaged(Path(path), sha256)
     if damage is not None:
         # Cached under no valid checksum, so a repaired file is processed on the next run.
-        return _save(work_dir, "damaged", EpisodeOutcome(episode_id, REJECTED, [damage]), {})
+        return _save(work_dir, DAMAGED, EpisodeOutcome(episode_id, REJECTED, [damage]), {})
     try:
         out = process_episode(Path(path), config)
         out.episode_id = episode_id  # the store's name for it, whatever the file says
@@ -189,18 +191,33 @@ def init_ray(workers: int, ray_address: str | None) -> None:
 
 
 def _run_parallel(todo: list[RawEpisode], config: ProcessConfig, work: Path, workers: int, ray_address: str | None,
-                  tick: Callable[[], None]) -> list[dict]:
+                  tick: Callable[[], None], task_fn: Callable[..., dict[str, Any]] = _ray_task) -> list[dict]:
+    """Each episode a Ray task. A worker that dies on an episode (a segfault in a native library, the
+    OOM killer) rejects that episode for this run, uncached so the next run tries it again; the
+    others go on, so one bad file never blocks the datasets of all."""
     import ray
+    from ray.exceptions import RayError
 
     init_ray(workers, ray_address)
-    task = ray.remote(num_cpus=1)(_ray_task)
-    pending = [task.remote(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)) for e in todo]
+    task = ray.remote(num_cpus=1, max_retries=0)(task_fn)  # a crash is retried by the next run
+    pending = {task.remote(str(e.path), e.episode_id, e.manifest.sha256, config, str(work)): e for e in todo}
     results = []
     while pending:
-        done, pending = ray.wait(pending, num_returns=1)
-        results.extend(ray.get(done))
+        done, _ = ray.wait(list(pending), num_returns=1)
+        episode = pending.pop(done[0])
+        try:
+            results.append(ray.get(done[0]))
+        except RayError as e:
+            reason = f"processing crashed ({type(e).__name__}: {_first_line(e)}); tried again on the next run"
+            log.error("%s: %s", episode.path, reason)
+            results.append(_save(work, CRASHED, EpisodeOutcome(episode.episode_id, REJECTED, [reason]), {}))
         tick()
     return results
+
+
+def _first_line(e: BaseException) -> str:
+    lines = [line.strip() for line in str(e).splitlines() if line.strip()]
+    return lines[0][:200] if lines else "no message"
 
 
 def _drop_stale(out_dir: Path, written: list[DatasetSummary]) -> None:
