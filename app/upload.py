@@ -41,7 +41,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="rig config (YAML) with an upload: section")
     p.add_argument("--data-root", help="override the config's data_root")
     p.add_argument("--once", action="store_true",
-                   help="exit when every episode is verified or failed (0: all verified, 1: some failed)")
+                   help="exit when every episode is verified or failed, or sent to a server that cannot confirm "
+                        "it (0: all verified, 1: some failed or unconfirmed)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar; a line per change instead")
 
 
@@ -129,7 +130,7 @@ def main(args: argparse.Namespace) -> int:
             if args.once and uploader.idle():
                 s = uploader.state()
                 bar.show(s)
-                code = 1 if s.failed else 0
+                code = 1 if s.failed or any(e.state == "verifying" for e in s.episodes) else 0
                 break
             time.sleep(0.5)
     except KeyboardInterrupt:
@@ -142,6 +143,8 @@ def main(args: argparse.Namespace) -> int:
     for e in final.episodes:
         if e.state == "failed":
             print(f"  {e.episode_id}: failed: {e.last_error}", file=sys.stderr)
+        elif e.state == "verifying" and args.once:
+            print(f"  {e.episode_id}: {e.last_error or 'sent, not confirmed by the server yet'}", file=sys.stderr)
     for problem in final.problems:
         print(f"  skipped {problem}", file=sys.stderr)
     if final.blocked:

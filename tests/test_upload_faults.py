@@ -67,6 +67,26 @@ def test_byte_flipped_without_checksums_is_rejected_then_sent_again_whole(tmp_pa
     assert [role for _, role in proxy.created()] == ["manifest", "mcap", "manifest", "mcap"]
 
 
+def test_against_a_plain_tus_server_episodes_stay_unconfirmed_and_once_ends(tmp_path, server, proxy):
+    """tusd has no GET /episodes: everything is sent, nothing counts as uploaded (no local copy is
+    ever removed for it), and `dexwild upload --once` ends saying so instead of waiting for ever."""
+    root = tmp_path / "data"
+    eid = make_episode(root, 1, 300_000)
+    proxy.plain_tus = True
+    rig = tmp_path / "rig.yaml"
+    config(tmp_path, proxy.url)  # the token file
+    base = (REPO / "configs" / "sim-single.yaml").read_text().replace("data_root: ../data/sim-single", f"data_root: {root}")
+    rig.write_text(base + f"upload:\n  server_url: {proxy.url}\n  token_file: token\n  poll_interval_s: 0.05\n"
+                          "  backoff_base_s: 0.05\n  backoff_max_s: 0.3\n  min_free_gib: 0\n  pause_while_recording: false\n")
+    r = subprocess.run([sys.executable, "-m", "app.upload", "--config", str(rig), "--once", "--no-progress"], cwd=REPO,
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1, r.stderr
+    assert f"{eid}: sent; this server cannot confirm episodes" in r.stderr, r.stderr
+    assert stored_files(server.store) == {eid: sha_of(root, eid)}  # it did arrive
+    row = UploadQueue(root).get(eid)
+    assert row.state == "verifying" and (root / SESSION / f"{eid}.mcap").exists()
+
+
 def test_client_killed_mid_upload_resumes_without_resending_confirmed_bytes(tmp_path, server, proxy):
     root = tmp_path / "data"
     eid = make_episode(root, 1, 6_000_000)

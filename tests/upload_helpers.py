@@ -281,6 +281,7 @@ class Proxy:
         self.seen = bytearray()  # everything the client sent, to read the requests back
         self.checksum_refusals = 0
         self.hide_checksum = False  # make the server look like tusd: no checksum extension
+        self.plain_tus = False  # ...and no GET /episodes (404) nor our OPTIONS marker
         self._lock = threading.Lock()
         threading.Thread(target=self._accept, daemon=True).start()
 
@@ -306,6 +307,8 @@ class Proxy:
         stalled = False
         try:
             while data := src.recv(65536):
+                if self.plain_tus:  # same length, so the counts stay true
+                    data = data.replace(b"GET /episodes/", b"GET /episodez/")
                 with self._lock:
                     self.seen += data
                     start, self.sent = self.sent, self.sent + len(data)
@@ -340,8 +343,10 @@ class Proxy:
         try:
             while data := src.recv(65536):
                 self.checksum_refusals += data.count(b"HTTP/1.1 460")
-                if self.hide_checksum:
+                if self.hide_checksum or self.plain_tus:
                     data = data.replace(b"expiration,checksum", b"expiration,xxxxxxxx")
+                if self.plain_tus:
+                    data = re.sub(rb"(?i)dexwild-episodes: 1\r\n", b"x-other-header: 1\r\n", data)
                 dst.sendall(data)
         except OSError:
             pass

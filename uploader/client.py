@@ -43,6 +43,12 @@ LOCK_FILE = ".uploader.lock"
 TOKEN_REFUSED = "server refused the token"
 
 
+# An episode sent whole to a tus server that has no GET /episodes (tusd): it cannot be confirmed, so
+# it never counts as uploaded and its local copy is never removed.
+NOT_CONFIRMED = "sent; this server cannot confirm episodes (not a dexwild ingest server), so the copy stays here"
+NOT_CONFIRMED_RETRY_S = 600.0
+
+
 class UploaderBusy(RuntimeError):
     """Another uploader already works on this data root; str() names it."""
 
@@ -142,11 +148,14 @@ class Uploader:
         self._wake.set()
 
     def idle(self) -> bool:
-        """Nothing left to do: every episode verified, failed, trashed or its deletion sent."""
+        """Nothing left to do: every episode verified, failed, trashed or its deletion sent, or sent
+        to a server that cannot confirm episodes (those stay `verifying`, their copies kept)."""
         if self.queue is None or self._rescan or self._scanning:
             return False
         counts = self.queue.counts()
-        return not any(counts[s] for s in (QUEUED, UPLOADING, VERIFYING, DELETE_QUEUED))
+        if any(counts[s] for s in (QUEUED, UPLOADING, DELETE_QUEUED)):
+            return False
+        return not counts[VERIFYING] or all(e.last_error == NOT_CONFIRMED for e in self.queue.entries(VERIFYING))
 
     def wait_idle(self, timeout: float | None = None) -> bool:
         deadline = None if timeout is None else time.monotonic() + timeout
@@ -401,6 +410,8 @@ class Uploader:
                 continue
             asked = True
             try:
+                if self._client.confirms_episodes is None:
+                    self._client.options()  # whether "not known" can mean "never will be"
                 reply = self._client.episode(entry.episode_id)
             except TusError as e:
                 self._handle(entry, e)
@@ -432,7 +443,12 @@ class Uploader:
             else:
                 self.queue.restart_from_zero(eid, reason)
             return
-        # pending, or not known yet (a tus server without our /episodes): ask again later
+        if state is None and self._client is not None and self._client.confirms_episodes is False:
+            # A plain tus server (tusd): sent, but nobody can say it was verified. Kept here; asked
+            # again now and then in case the server is swapped for ours.
+            self.queue.update(eid, next_attempt_unix=time.time() + NOT_CONFIRMED_RETRY_S, last_error=NOT_CONFIRMED)
+            return
+        # pending, or not known yet: ask again later
         wait = self.config.poll_interval_s * (1 if state == "pending" else 5)
         self.queue.update(eid, next_attempt_unix=time.time() + wait,
                           last_error="" if state == "pending" else "the server does not know this episode (yet)")

@@ -195,6 +195,8 @@ class TusClient:
         self._origin = self._origin_of(self.base)
         self._conn: http.client.HTTPConnection | None = None
         self._checksum: bool | None = None  # learnt from OPTIONS
+        # Learnt from OPTIONS: whether the server answers GET /episodes/<id> (ours does; tusd does not).
+        self.confirms_episodes: bool | None = None
 
     # -- connection --------------------------------------------------------------------------------
 
@@ -335,6 +337,7 @@ class TusClient:
         extensions = {e.strip() for e in headers.get("tus-extension", "").split(",")}
         algorithms = {a.strip().lower() for a in headers.get("tus-checksum-algorithm", "").split(",")}
         self._checksum = self.chunk_checksum and "checksum" in extensions and "sha256" in algorithms
+        self.confirms_episodes = headers.get("dexwild-episodes", "").strip() == "1"
         return headers
 
     @property

@@ -153,7 +153,9 @@ class IngestServer:
     async def options(self, request: Request) -> Response:
         return _text(204, headers={"Tus-Version": TUS_VERSION, "Tus-Extension": TUS_EXTENSIONS,
                                    "Tus-Checksum-Algorithm": ",".join(CHECKSUMS),
-                                   "Tus-Max-Size": str(self.config.max_upload_bytes)})
+                                   "Tus-Max-Size": str(self.config.max_upload_bytes),
+                                   # ours, not tus: GET /episodes/<id> says when an episode is verified
+                                   "Dexwild-Episodes": "1"})
 
     async def create(self, request: Request) -> Response:
         device = self._device(request)
