@@ -9,7 +9,7 @@ PUT, and the server process's CPU seconds per GB; then the time from the last by
 the sha256 must be read back from disk).
 
     .venv/bin/python benchmarks/bench_ingest.py [--episodes 20] [--episode-mb 50] [--big-mb 500]
-        [--chunk-mb 16] [--http httptools|h11] [--repeat 3] [--dir /tmp]
+        [--chunk-mb N (default: the uploader's chunk_mib)] [--http httptools|h11] [--repeat 3] [--dir /tmp]
 
 The tus variants use our uploader's client (uploader/tus.py) exactly as `dexwild upload` sends an
 episode (manifest, MCAP, then the server's word that it is stored), with and without per-chunk
@@ -37,6 +37,8 @@ import numpy as np
 import psutil
 from fastapi import Request  # module level: FastAPI resolves the PUT route's annotations here
 from fastapi.responses import Response
+
+from uploader.config import UploadConfig
 
 REPO = Path(__file__).resolve().parent.parent
 TOKEN = "dw_bench-token"
@@ -286,7 +288,8 @@ def main() -> None:
     p.add_argument("--episodes", type=int, default=20)
     p.add_argument("--episode-mb", type=float, default=50)
     p.add_argument("--big-mb", type=float, default=500)
-    p.add_argument("--chunk-mb", type=float, default=16)
+    p.add_argument("--chunk-mb", type=float, default=UploadConfig.chunk_mib * 2**20 / MB,
+                   help="PATCH size; default: the uploader's (chunk_mib)")
     p.add_argument("--http", default="httptools", choices=["h11", "httptools"])
     p.add_argument("--repeat", type=int, default=3, help="runs of each variant, in turn (the median is printed)")
     p.add_argument("--dir", default=tempfile.gettempdir())

@@ -74,8 +74,8 @@ class RawStore:
 
         `move`: rename the file in instead of copying it (the ingest server's uploads live in the same
         store, so an episode is not written twice). `known_sha256`, with `move` only: the sha256 that
-        the caller computed over exactly these bytes as it wrote them; it replaces reading the file
-        back, which right after writing would only re-read the page cache."""
+        the caller computed over exactly these bytes as it wrote and fsynced them; it replaces reading
+        the file back (right after writing, only the page cache) and a second fsync."""
         try:
             dest_dir = self.episode_dir(manifest)
             dest = inside(dest_dir, manifest.file)
@@ -101,9 +101,10 @@ class RawStore:
         if got != manifest.sha256:
             tmp.unlink()
             raise StoreError(f"{episode_file.name}: sha256 {got[:12]} does not match its manifest ({manifest.sha256[:12]})")
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, dest)
+        if not (moved and known_sha256):
+            with open(tmp, "rb+") as f:
+                os.fsync(f.fileno())
+        os.replace(tmp, dest)  # made durable with the folder by write_manifest's fsync of it
         write_manifest(manifest_path(dest), manifest)
         return dest, True
 

@@ -8,7 +8,7 @@ and the last error in plain words.
 WAL with synchronous=FULL: every commit is on disk before the worker acts on it. The order that
 matters is "verified" committed before a local copy is removed; with NORMAL a power cut could undo
 that commit while the unlink survived, leaving a queue that believes an episode it no longer has is
-unsent. The cost is one fsync per state change or chunk (8 MiB), nothing beside the recorder's writes.
+unsent. The cost is one fsync per state change or chunk (chunk_mib), nothing beside the recorder's writes.
 
 States: queued -> uploading -> verifying -> verified [-> removed_local]; failed (needs a person or
 retry_now); trashed (deleted before anything was sent: never sent); delete_queued -> deleted_sent

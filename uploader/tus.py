@@ -180,7 +180,7 @@ class TusClient:
     """Requests to one tus server. Not thread-safe: one worker thread owns it."""
 
     def __init__(self, server_url: str, token: str, *, connect_timeout_s: float = 10.0, read_timeout_s: float = 60.0,
-                 chunk_bytes: int = 8 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None,
+                 chunk_bytes: int = 32 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None,
                  chunk_checksum: bool = False) -> None:
         self.base = server_url.rstrip("/") + "/"
         self.files_url = urljoin(self.base, "files/")

@@ -130,7 +130,7 @@ class EpisodeBook:
         rec = self._record(manifest, dest, man_u.info.sha256, mcap_u.info.device, "")
         self.db.set_episode(rec, job_kind="process" if new else None)
         for u in (man_u, mcap_u):
-            self.uploads.remove(u)
+            self.uploads.remove(u, durable=False)  # stored and recorded: a crash here only leaves duplicates
         self._duplicates(rec, [u for u in uploads if u not in (man_u, mcap_u)])  # older complete copies
         log.info("stored %s (%d bytes, from %s)%s", episode_id, manifest.bytes, mcap_u.info.device,
                  "" if new else ", already in the raw store")

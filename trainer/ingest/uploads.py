@@ -272,17 +272,20 @@ class UploadTable:
         with self._lock:
             return list(self._uploads.values())
 
-    def remove(self, upload: Upload) -> None:
+    def remove(self, upload: Upload, durable: bool = True) -> None:
+        """`durable=False` when a removal undone by a crash is harmless (an upload whose episode is
+        stored: the next start settles it as a duplicate and removes it), to spare an fsync."""
         with self._lock:
             self._uploads.pop(upload.info.upload_id, None)
         upload.removed = True
-        self._remove_files(upload.info.upload_id)
+        self._remove_files(upload.info.upload_id, durable)
 
-    def _remove_files(self, upload_id: str) -> None:
+    def _remove_files(self, upload_id: str, durable: bool = True) -> None:
         # The info file goes last, so a crash half-way leaves files that the next start removes.
         for suffix in (".bin", ".pending", ".json"):
             (self.folder / f"{upload_id}{suffix}").unlink(missing_ok=True)
-        fsync_dir(self.folder)
+        if durable:
+            fsync_dir(self.folder)
 
     def expired(self, expiry_days: float, now: float | None = None) -> list[Upload]:
         now = time.time() if now is None else now
