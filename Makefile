@@ -4,13 +4,22 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench clean-venv system-deps
+.PHONY: demo test bench clean-venv system-deps lerobot-env
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
+
+# LeRobot itself, for the tests that load our exports, in an isolated folder beside the venv (its
+# torch pin conflicts with ours; tools/lerobot-env.sh says how). The export's own packages are in dev.
+LEROBOT_STAMP := $(VENV)/.lerobot-env
+$(LEROBOT_STAMP): $(STAMP) tools/lerobot-env.sh
+	bash tools/lerobot-env.sh $(PY) $(VENV)/lerobot-env
+	touch $(LEROBOT_STAMP)
+
+lerobot-env: $(LEROBOT_STAMP)
 
 demo: $(STAMP)
 	$(VENV)/bin/dexwild demo

@@ -329,14 +329,16 @@ def build_parser() -> argparse.ArgumentParser:
     dv.add_argument("--json", action="store_true", help="print one JSON object")
     dv.set_defaults(func=cmd_devices)
 
-    # Subcommands whose module brings its own arguments and main (app/<name>.py).
+    # Subcommands whose module brings its own arguments and main (app/<name>.py, "-" read as "_").
     for name, text in (
         ("calibrate", "camera intrinsics from a recorded ChArUco board sequence"),
         ("upload", "send finished episodes to the ingest server (resumable, verified)"),
         ("serve", "the ingest server: receives episodes from the uploaders (tus)"),
         ("train", "co-train a policy on human + robot datasets (docs/TRAINING.md)"),
+        ("export", "write a training dataset in another stack's format: lerobot (docs/TRAINING.md)"),
+        ("serve-policy", "answer a robot controller with a trained policy's action chunks over a local socket"),
     ):
-        mod = importlib.import_module(f"app.{name}")
+        mod = importlib.import_module(f"app.{name.replace('-', '_')}")
         sp = sub.add_parser(name, help=text)
         mod.add_arguments(sp)
         sp.set_defaults(func=mod.main)

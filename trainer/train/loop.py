@@ -203,12 +203,17 @@ def _train(config: TrainConfig, d: ddp.Dist, resume: bool, max_steps: int | None
     summary = TrainSummary(out=out, start_step=step, step=step,
                            last_checkpoint=ckpt_path if ckpt is not None else None)
 
+    # What inference needs of the data beside the widths: the hands, their joints and the step rate
+    # (of the robot dataset, whose units the policy answers in; the first one for human-only runs).
+    rb = loader.dataset.buffers[robot_index if robot_index is not None else 0]
+    layout = {"sides": rb.sides, "joint_names": list(rb.attrs["joint_names"]), "policy_hz": float(rb.attrs["policy_hz"])}
+
     def checkpoint_state() -> dict[str, Any]:
         return {"model": policy.state_dict(), "ema": ema.state_dict() if ema is not None else None,
                 "optimizer": opt.state_dict(), "scheduler": sched.state_dict(), "loader": loader.state_dict(),
                 "rng": ddp.gather(rng_state(), d), "normalizers": [n.to_dict() for n in loader.normalizers],
                 "robot_normalizer": robot_index, "policy": spec, "steps": config.steps,
-                "config": config_to_dict(config), "world_size": d.world_size}
+                "config": config_to_dict(config), "world_size": d.world_size, "layout": layout}
 
     # A checkpoint is "good" once the loss its weights give (the next step's) is finite: a NaN at step
     # k+1 means the weights saved at step k are already bad, so the message names the one before.
