@@ -159,7 +159,7 @@ def test_delete_last_asks_first_and_undo_restores(qtbot, gui):
     assert gui.delete_button.isEnabled()  # redrawn when the stop finished
     qtbot.mouseClick(gui.delete_button, Qt.LeftButton)
     box = gui.confirm_box
-    assert box is not None and episode_id in box.text()
+    assert box is not None and short_id(episode_id) in box.text()
     qtbot.mouseClick(box.no_button, Qt.LeftButton)
     _commands_done(qtbot, gui)  # a delete issued by Cancel would have finished before this
     assert gui.client.recorder.status().count_at_location == 1 and not gui.deleted and gui.confirm_box is None

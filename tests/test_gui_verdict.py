@@ -88,7 +88,10 @@ def test_delete_with_the_pedal_alone_walks_back_and_undo_restores(qtbot, gui):
     # Page Up asks; Page Down answers No (and starts nothing); Enter does nothing.
     _pedal(qtbot, gui, Qt.Key_PageUp)
     box = gui.confirm_box
-    assert box is not None and second in box.text()
+    assert box is not None and short_id(second) in box.text()
+    # The buttons name the pedal's keys, not Space or Enter (which the question ignores).
+    assert "(Page Down)" in box.no_button.text() and "Page Up" in box.yes_button.text(), \
+        (box.no_button.text(), box.yes_button.text())
     qtbot.keyClick(box, Qt.Key_Return)
     _commands_done(qtbot, gui)
     assert gui.confirm_box is box and box.isVisible()  # Enter never silently cancels
@@ -106,7 +109,7 @@ def test_delete_with_the_pedal_alone_walks_back_and_undo_restores(qtbot, gui):
     assert gui.counter.text() == "1 / 100 at Cafeteria"
     # Again: the one before it.
     _pedal(qtbot, gui, Qt.Key_PageUp)
-    assert first in gui.confirm_box.text()
+    assert short_id(first) in gui.confirm_box.text()
     _pedal(qtbot, gui, Qt.Key_PageUp)
     _commands_done(qtbot, gui)
     assert gui.deleted == [second, first] and gui.counter.text() == "0 / 100 at Cafeteria"
@@ -137,7 +140,7 @@ def test_delete_walks_back_into_the_session_before_a_restart(qtbot, tmp_path):
         assert st.deletable == before and st.last_episode.episode_id == before
         assert f"Last: {short_id(before)}" in window.last_label.text() and window.counter.text() == "1 / 100 at Cafeteria"
         _pedal(qtbot, window, Qt.Key_PageUp)
-        assert before in window.confirm_box.text()
+        assert short_id(before) in window.confirm_box.text()
         qtbot.mouseClick(window.confirm_box.yes_button, Qt.LeftButton)  # "Yes, delete" by touch
         _commands_done(qtbot, window)
         assert window.deleted == [before] and window.client.recorder.status().count_at_location == 0
@@ -313,7 +316,8 @@ def test_the_tracking_view_keeps_the_rec_bar_and_names_each_cube(qtbot, gui):
     assert seen and len(xs) > 20
     # The outline is drawn around where the cube was found on this very frame.
     assert abs(xs.mean() / w - at[0]) < 0.1 and abs(ys.mean() / h - at[1]) < 0.1
-    _pedal(qtbot, gui, Qt.Key_PageDown)
+    qtbot.keyClick(view, Qt.Key_PageDown)  # the open view has the focus: the pedal still works
+    _commands_done(qtbot, gui)
     _run_until(qtbot, gui, lambda: view.indicator.recording is True, 2.0, "the REC bar in the tracking view")
     assert "REC" in view.indicator.text()
     cam.occlude("right", True)

@@ -13,8 +13,6 @@ import json
 from PySide6.QtCore import QEvent, QObject, Qt, QTimer, Signal
 from PySide6.QtGui import QKeyEvent
 from PySide6.QtWidgets import (
-    QGridLayout,
-    QGroupBox,
     QHBoxLayout,
     QLabel,
     QMainWindow,
@@ -37,7 +35,8 @@ from ui.questions import DISCARD, STOP_AND_SAVE, close_question, delete_question
 from ui.tracking_view import TrackingViewDialog
 from ui.session_combo import GuiSettings, SessionCombo, entry_problem, load_last_session
 from ui.upload_panel import UploadPanel
-from ui.widgets import Banners, DeviceTiles, ImageView, RecordingIndicator, TrackingPanel
+from ui.sensor_grid import SensorColumn
+from ui.widgets import Banners, ImageView, RecordingIndicator, Thumbnails
 
 REFRESH_MS = 100
 NOTICE_S = 4.0  # a passing notice ("Stop first, then delete.") goes away by itself after this long
@@ -47,6 +46,7 @@ _QT_KEYS = {
     Qt.Key_Left: "left", Qt.Key_Right: "right", Qt.Key_Home: "home", Qt.Key_End: "end",
     Qt.Key_MediaPlay: "media_play_pause", Qt.Key_MediaNext: "media_next", Qt.Key_MediaPrevious: "media_previous",
 }
+_IGNORED_IN_QUESTION = ("enter", "space")  # a keyboard's Enter or Space must not answer the delete question
 
 
 class MainWindow(QMainWindow):
@@ -82,7 +82,10 @@ class MainWindow(QMainWindow):
         self.last_status: RecorderStatus | None = None
         self.setWindowTitle(f"DexWild recorder: {info.rig_id}")
         self.setStyleSheet(style.SHEET)
-        self.resize(800, 480)
+        # The whole screen, whatever its size (800x480 on the rig, 1280x800 on a bigger one): the
+        # layout grows into it; maximized where a window manager runs, screen-sized where none does.
+        self.resize(self.screen().availableGeometry().size())
+        self.setWindowState(Qt.WindowMaximized)
         self._build()
         self._attached = client.attach_count()
         if session_from_recorder:
@@ -129,13 +132,28 @@ class MainWindow(QMainWindow):
         session.addWidget(self.counter)
         outer.addLayout(session)
 
+        # Two columns: what the collector does and reads (left), what the sensors say (right). On a
+        # bigger screen both grow: the previews take the left's extra height, the tiles the width.
         body = QHBoxLayout()
+        body.addLayout(self._controls(), 4)
+        info = self.client.info
+        self.sensors = SensorColumn(list(info.devices), list(info.sides), info.has_tracking)
+        self.sensors.tracking_view_asked.connect(self.show_tracking_view)
+        self.tiles, self.tracking = self.sensors.tiles, self.sensors.tracking
+        body.addWidget(self.sensors, 5)
+        outer.addLayout(body, 1)
+        self.setCentralWidget(root)
+
+    def _controls(self) -> QVBoxLayout:
         left = QVBoxLayout()
+        top = QHBoxLayout()  # the REC bar beside START/STOP: one row, not two, on a 480-pixel screen
         self.indicator = RecordingIndicator()
-        left.addWidget(self.indicator)
+        self.indicator.setMinimumHeight(style.START_PX)
+        top.addWidget(self.indicator, 3)
         self.start_stop = self._button("START", lambda: self.runner.run("toggle"))
         self.start_stop.setObjectName("startStop")
-        left.addWidget(self.start_stop)
+        top.addWidget(self.start_stop, 2)
+        left.addLayout(top)
         row = QHBoxLayout()
         self.delete_button = self._button("Delete last", self.ask_delete_last)
         self.undo_button = self._button("Undo delete", self.undo_delete)
@@ -151,38 +169,13 @@ class MainWindow(QMainWindow):
         self.last_label.setWordWrap(True)
         left.addWidget(self.last_label)
         self.palm_views: dict[str, ImageView] = {}
-        if self.palm_rotations:
-            previews = QGridLayout()  # two per row: one hand's thumb and pinky cameras side by side
-            small = len(self.palm_rotations) > 2
-            for i, topic in enumerate(self.palm_rotations):
-                self.palm_views[topic] = ImageView(80, 60) if small else ImageView(128, 96)
-                previews.addWidget(self.palm_views[topic], i // 2, i % 2)
-            previews.setColumnStretch(2, 1)
-            left.addLayout(previews)
+        least = (80, 60) if len(self.palm_rotations) > 2 else (128, 96)  # one row fits an 800x480 screen
+        for topic in self.palm_rotations:  # a hand's thumb and pinky cameras side by side, left hand first
+            self.palm_views[topic] = ImageView(*least, style.preview_name(topic))
+        left.addWidget(Thumbnails(list(self.palm_views.values())), 1)  # takes a bigger screen's height
         self.upload_label = self.upload_panel.line
         left.addWidget(self.upload_panel)
-        left.addStretch(1)
-        body.addLayout(left, 5)
-
-        right = QVBoxLayout()
-        info = self.client.info
-        names = list(info.devices)
-        self.tiles = DeviceTiles(names, columns=2 if len(names) <= 4 else 4)
-        sensors = QGroupBox("Sensors")
-        QVBoxLayout(sensors).addWidget(self.tiles)
-        right.addWidget(sensors)
-        self.tracking = TrackingPanel(list(info.sides)) if info.has_tracking else None
-        if self.tracking is not None:
-            box = QGroupBox("Wrist tracking")
-            lay = QVBoxLayout(box)
-            lay.addWidget(self.tracking)
-            self.show_tracking_button = self._button("Show tracking camera", self.show_tracking_view)
-            lay.addWidget(self.show_tracking_button)
-            right.addWidget(box)
-        right.addStretch(1)
-        body.addLayout(right, 6)
-        outer.addLayout(body, 1)
-        self.setCentralWidget(root)
+        return left
 
     def _combos(self) -> tuple[SessionCombo, ...]:
         return tuple(c for c in (getattr(self, "collector", None), getattr(self, "location", None),
@@ -241,6 +234,11 @@ class MainWindow(QMainWindow):
                     c.hidePopup()  # the choice stays what it was; the pedal does what it always does
                 self.runner.press(name)
                 return True
+        if obj is self.tracking_view and event.type() == QEvent.KeyPress:
+            name = self._key_name(event)
+            if name is not None and name in self.trigger_keys:  # the view has the focus once opened
+                self.runner.press(name)
+                return True
         if obj is self.confirm_box and event.type() == QEvent.KeyPress:
             if event.key() in (Qt.Key_Return, Qt.Key_Enter, Qt.Key_Space):
                 return True
@@ -273,7 +271,9 @@ class MainWindow(QMainWindow):
         self.runner.call("session", apply)
 
     def _key_words(self, action: str, fallback: str) -> str:
-        key = next((k for k, a in self.trigger_keys.items() if a == action), None)
+        """The key to name for `action` in the delete question: the pedal's, never Enter or Space,
+        which the question ignores."""
+        key = next((k for k, a in self.trigger_keys.items() if a == action and k not in _IGNORED_IN_QUESTION), None)
         return KEY_WORDS.get(key, key.upper()) if key else fallback
 
     def ask_delete_last(self) -> None:
@@ -315,8 +315,9 @@ class MainWindow(QMainWindow):
         if self.tracking_view is None:
             self.tracking_view = TrackingViewDialog(self, tuple(self.client.info.sides))
             self.tracking_view.finished.connect(self._tracking_view_closed)
+            self.tracking_view.installEventFilter(self)  # the pedal works with the view open and focused
         self.previews.tracking_enabled = True
-        self.tracking_view.show()
+        self.tracking_view.show_over(self)
 
     def _tracking_view_closed(self, *_: object) -> None:
         self.previews.tracking_enabled = False
@@ -372,9 +373,7 @@ class MainWindow(QMainWindow):
         sheet = f"color: {colour};" + (" font-weight: bold;" if colour == style.LOST else "")
         if sheet != self.last_label.styleSheet():  # a new sheet re-polishes the widget: only on change
             self.last_label.setStyleSheet(sheet)
-        self.tiles.update_health(st.devices)
-        if self.tracking is not None:
-            self.tracking.update_state(st.tracking, recording)
+        self.sensors.update_state(st, recording)
         self._show_previews()
         self._show_upload()
         self.banners.set_banners(self._banner_items(st, gone))

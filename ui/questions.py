@@ -24,8 +24,8 @@ def _button(box: QMessageBox, text: str, role: QMessageBox.ButtonRole, code: int
 def delete_question(parent: QWidget, episode_id: str, length: str, yes_key: str, no_key: str) -> QMessageBox:
     """Yes/No, named with the pedal keys that answer them; `box.yes_button`, `box.no_button`."""
     box = QMessageBox(QMessageBox.Warning, "Delete last episode",
-                      f"Delete episode {short_id(episode_id)}{length}?\nIt goes to the trash ({episode_id}) and "
-                      "can be restored.", QMessageBox.NoButton, parent)
+                      f"Delete episode {short_id(episode_id)}{length}?\nIt goes to the trash and can be "
+                      "restored (Undo delete).", QMessageBox.NoButton, parent)
     box.yes_button = _button(box, f"Yes, delete ({yes_key})", QMessageBox.YesRole, QMessageBox.Yes)
     box.no_button = _button(box, f"No, keep it ({no_key})", QMessageBox.NoRole, QMessageBox.No)
     box.setEscapeButton(box.no_button)

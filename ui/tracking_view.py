@@ -7,13 +7,15 @@ RIGHT names are drawn on the frame itself (ui/previews.py, found on the frame sh
 """
 from __future__ import annotations
 
+from PySide6.QtCore import Qt
 from PySide6.QtWidgets import QDialog, QHBoxLayout, QLabel, QPushButton, QVBoxLayout, QWidget
 
 from ui import style
 from ui.previews import cube_hint
-from ui.widgets import ImageView, RecordingIndicator
+from ui.widgets import BADGE_GAP_PX, ImageView, RecordingIndicator
 
-VIEW_W, VIEW_H = 544, 306  # 16:9, leaving room for the side column on an 800x480 screen
+VIEW_W, VIEW_H = 512, 288  # 16:9, the least: leaves room for the side column on an 800x480 screen
+SIDE_PX = 232  # the side column: REC bar, a badge per hand, Close
 
 
 class TrackingViewDialog(QDialog):
@@ -24,22 +26,30 @@ class TrackingViewDialog(QDialog):
         self.view = ImageView(VIEW_W, VIEW_H)
         lay.addWidget(self.view)
         side = QVBoxLayout()
+        side.setSpacing(BADGE_GAP_PX)
         self.indicator = RecordingIndicator()
         side.addWidget(self.indicator)
         self.cube_labels: dict[str, QLabel] = {}
         for s in sides:
             label = QLabel()
             label.setWordWrap(True)
-            label.setFixedWidth(200)
+            label.setFixedWidth(SIDE_PX)
             label.setMinimumHeight(style.TOUCH_MIN_PX)
             self.cube_labels[s] = label
             side.addWidget(label)
         side.addStretch(1)
+        self.indicator.setFixedWidth(SIDE_PX)
         close = QPushButton("Close")
+        close.setFocusPolicy(Qt.NoFocus)  # keys go to the view, which hands the pedal's to the window
         close.clicked.connect(self.close)
         side.addWidget(close)
         lay.addLayout(side)
         self._shown: dict[str, str] = {}
+
+    def show_over(self, window: QWidget) -> None:
+        """Shown over the whole of `window` (the screen, on the rig): the picture takes the room."""
+        self.setGeometry(window.geometry())
+        self.show()
 
     def show_cubes(self, cubes: dict[str, tuple[bool, tuple[float, float] | None]]) -> None:
         """Per hand, from the frame shown: TRACKED, or NOT SEEN with what to do."""

@@ -71,7 +71,6 @@ class UploadPanel(QWidget):
         lay.setContentsMargins(0, 0, 0, 0)
         self.line = QLabel(NOT_CONFIGURED)
         self.line.setWordWrap(True)
-        self.line.setStyleSheet("font-size: 10pt;")
         lay.addWidget(self.line, 0, 0)
         self.retry = QPushButton("Retry now")
         self.retry.setFocusPolicy(Qt.NoFocus)  # keys belong to the clicker/pedal, not to widgets
@@ -102,7 +101,7 @@ class UploadPanel(QWidget):
         self.view = v
         self.line.setText(upload_text(v))
         colour = _COLOURS.get(v.phase) if v is not None and (v.phase != "done" or v.done) else None
-        self.line.setStyleSheet("font-size: 10pt;" + (f" color: {colour}; font-weight: bold;" if colour else ""))
+        self.line.setStyleSheet(f"color: {colour}; font-weight: bold;" if colour else "")
         uploading = v is not None and v.phase == "uploading"
         if uploading:
             self.bar.setValue(round(1000 * v.bytes_done / v.bytes_total) if v.bytes_total else 0)

@@ -1,9 +1,9 @@
 """The main window's parts; each one is updated from a recorder status snapshot, nothing else."""
 from __future__ import annotations
 
-from PySide6.QtCore import Qt
-from PySide6.QtGui import QImage, QPixmap
-from PySide6.QtWidgets import QFrame, QGridLayout, QHBoxLayout, QLabel, QVBoxLayout, QWidget
+from PySide6.QtCore import QSize, Qt
+from PySide6.QtGui import QFont, QFontMetrics, QImage, QPixmap
+from PySide6.QtWidgets import QFrame, QGridLayout, QHBoxLayout, QLabel, QSizePolicy, QVBoxLayout, QWidget
 
 from contract.health import DeviceHealth
 from recorder.tracking_monitor import TrackingState
@@ -12,6 +12,7 @@ from ui import style
 
 # A gap between readings is worth showing from this long (and at least 3 frame periods) on.
 GAP_SHOWN_MS = 100.0
+BADGE_GAP_PX = 8  # between the cube badges of a bimanual rig (one above the other)
 
 
 def gap_text(h: DeviceHealth) -> str:
@@ -38,11 +39,11 @@ class DeviceTile(QFrame):
         self.state = ""
         self.setObjectName("tile")
         lay = QVBoxLayout(self)
-        lay.setContentsMargins(6, 3, 6, 3)
+        lay.setContentsMargins(4, 3, 4, 3)  # narrow: three DISCONNECTED tiles side by side on 800 px
         lay.setSpacing(0)
         self.name_label = QLabel(style.tile_name(name))
+        self.name_label.setObjectName("tileName")
         self.setToolTip(style.human_name(name))
-        self.setMaximumWidth(120)
         self.state_label = QLabel()
         self.rate_label = QLabel()
         self.rate_label.setWordWrap(True)  # "60 / 60 Hz · gap 1.6 s" does not fit the tile's width
@@ -60,23 +61,6 @@ class DeviceTile(QFrame):
         self.rate_label.setText(f"{h.rate_hz:.0f} / {h.expected_hz:.0f} Hz" + (f" {gap}" if gap else ""))
 
 
-class DeviceTiles(QWidget):
-    def __init__(self, names: list[str], columns: int = 3, parent: QWidget | None = None) -> None:
-        super().__init__(parent)
-        grid = QGridLayout(self)
-        grid.setContentsMargins(0, 0, 0, 0)
-        grid.setSpacing(4)
-        grid.setAlignment(Qt.AlignLeft | Qt.AlignTop)
-        self.tiles = {n: DeviceTile(n) for n in names}
-        for i, tile in enumerate(self.tiles.values()):
-            grid.addWidget(tile, i // columns, i % columns)
-
-    def update_health(self, devices: list[DeviceHealth]) -> None:
-        for h in devices:
-            if h.name in self.tiles:
-                self.tiles[h.name].update_health(h)
-
-
 class RecordingIndicator(QLabel):
     """Unmistakable: a red bar with elapsed time while recording, grey READY otherwise."""
 
@@ -85,6 +69,12 @@ class RecordingIndicator(QLabel):
         self.setAlignment(Qt.AlignCenter)
         self.setMinimumHeight(56)
         self.recording = None
+        self.setStyleSheet(self._sheet(style.IDLE))
+        # As wide as the longest it says: the bar must not grow (and shift its row) when REC starts.
+        font = QFont(self.font())
+        font.setPixelSize(style.BIG_FONT_PX)
+        font.setBold(True)
+        self.setMinimumWidth(QFontMetrics(font).horizontalAdvance("\u25cf REC  88:88.8") + 24)
         self.show_state(False, 0.0)
 
     def show_state(self, recording: bool, elapsed_s: float) -> None:
@@ -96,8 +86,12 @@ class RecordingIndicator(QLabel):
         if recording != self.recording:
             self.recording = recording
             colour = style.REC if recording else style.IDLE
-            self.setStyleSheet(f"background: {colour}; color: white; font-size: {style.BIG_FONT_PT}pt; "
-                               "font-weight: bold; border-radius: 8px;")
+            self.setStyleSheet(self._sheet(colour))
+
+    @staticmethod
+    def _sheet(colour: str) -> str:
+        return (f"background: {colour}; color: white; font-size: {style.BIG_FONT_PX}px; font-weight: bold; "
+                "border-radius: 8px;")
 
 
 class TrackingPanel(QWidget):
@@ -107,6 +101,7 @@ class TrackingPanel(QWidget):
         super().__init__(parent)
         lay = QVBoxLayout(self)
         lay.setContentsMargins(0, 0, 0, 0)
+        lay.setSpacing(BADGE_GAP_PX)  # the two hands' badges, one above the other, must not read as one
         self.seen: dict[str, bool | None] = {s: None for s in sides}
         self.labels: dict[str, QLabel] = {}
         self.shares: dict[str, QLabel] = {}
@@ -115,7 +110,6 @@ class TrackingPanel(QWidget):
             self.labels[s] = QLabel()
             self.labels[s].setMinimumHeight(36)
             self.shares[s] = QLabel()
-            self.shares[s].setStyleSheet("font-size: 10pt;")
             row.addWidget(self.labels[s])
             row.addWidget(self.shares[s], 1)
             lay.addLayout(row)
@@ -143,21 +137,102 @@ class TrackingPanel(QWidget):
 
 
 class ImageView(QLabel):
-    """Shows an RGB numpy image (already decoded and scaled off the GUI thread)."""
+    """Shows an RGB numpy image (already decoded and scaled off the GUI thread), at least w x h and
+    growing with the room the layout gives it (a 1280x800 screen shows bigger previews);
+    `caption` names the camera on the picture ("L thumb")."""
 
-    def __init__(self, w: int, h: int, parent: QWidget | None = None) -> None:
+    def __init__(self, w: int, h: int, caption: str = "", parent: QWidget | None = None) -> None:
         super().__init__(parent)
-        self.setFixedSize(w, h)
+        self._least = QSize(w, h)
+        self.setMinimumSize(w, h)
+        self.setSizePolicy(QSizePolicy.Expanding, QSizePolicy.Expanding)
         self.setAlignment(Qt.AlignCenter)
         self.setStyleSheet("background: #263238; color: #b0bec5;")
         self.setText("no image")
+        self.caption: QLabel | None = None
+        if caption:
+            self.caption = QLabel(caption, self)
+            self.caption.setObjectName("caption")
+            # Its own sheet: the view's ("background: ...") would otherwise be the caption's too.
+            self.caption.setStyleSheet("background: rgba(0, 0, 0, 160); color: white; padding: 0px 4px;")
+            self.caption.move(0, 0)
         self.shown = 0  # frames shown (tests check previews are live)
+
+    # The size asked for is the least one, whatever picture is shown: a picture scaled to the
+    # view's size must not make the view ask for more (it would grow at every frame).
+    def sizeHint(self) -> QSize:
+        return self._least
+
+    def minimumSizeHint(self) -> QSize:
+        return self._least
+
+    def resizeEvent(self, event) -> None:
+        super().resizeEvent(event)
+        if self.caption is not None:
+            self.caption.adjustSize()
 
     def show_rgb(self, rgb) -> None:
         h, w = rgb.shape[:2]
         img = QImage(rgb.data, w, h, 3 * w, QImage.Format_RGB888)
         self.setPixmap(QPixmap.fromImage(img).scaled(self.width(), self.height(), Qt.KeepAspectRatio))
         self.shown += 1
+
+
+class Thumbnails(QWidget):
+    """The palm cameras' previews, in as many columns as make the pictures biggest in the room the
+    layout gives: it asks for one row (the least), and four cameras go two by two where the height
+    allows (a bimanual rig's column, a bigger screen)."""
+
+    GAP_PX = 6
+
+    def __init__(self, views: list[ImageView], parent: QWidget | None = None) -> None:
+        super().__init__(parent)
+        self.views = views
+        self._grid = QGridLayout(self)
+        self._grid.setContentsMargins(0, 0, 0, 0)
+        self._grid.setSpacing(self.GAP_PX)
+        self.columns = 0
+        self._arrange(len(views))
+
+    def _least(self) -> QSize:
+        n = len(self.views)
+        least = self.views[0].minimumSizeHint() if n else QSize(0, 0)
+        return QSize(n * least.width() + (n - 1) * self.GAP_PX if n else 0, least.height())
+
+    def sizeHint(self) -> QSize:
+        return self._least()
+
+    def minimumSizeHint(self) -> QSize:
+        return self._least()
+
+    def _arrange(self, columns: int) -> None:
+        if columns == self.columns or not self.views:
+            return
+        self.columns = columns
+        for v in self.views:
+            self._grid.removeWidget(v)
+        for i, v in enumerate(self.views):
+            self._grid.addWidget(v, i // columns, i % columns)
+
+    def _best_columns(self, width: int, height: int) -> int:
+        n = len(self.views)
+        least = self.views[0].minimumSizeHint()
+        best, best_scale = n, 0.0
+        for c in range(1, n + 1):
+            rows = -(-n // c)
+            w = (width - (c - 1) * self.GAP_PX) / c
+            h = (height - (rows - 1) * self.GAP_PX) / rows
+            if w < least.width() or h < least.height():
+                continue
+            scale = min(w / least.width(), h / least.height())  # how big a picture of the views' shape gets
+            if scale > best_scale:
+                best, best_scale = c, scale
+        return best
+
+    def resizeEvent(self, event) -> None:
+        super().resizeEvent(event)
+        if self.views:
+            self._arrange(self._best_columns(self.width(), self.height()))
 
 
 class Banners(QWidget):
