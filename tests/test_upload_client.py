@@ -141,6 +141,9 @@ def test_a_recording_that_starts_mid_chunk_pauses_the_upload_there(tmp_path, ser
     up.start()
     try:
         assert wait_for(lambda: up._client is not None and up._client.bytes_sent > 400_000, 10)
+        # The bar moves within the chunk (bytes sent), though the server confirms only at its end.
+        assert wait_for(lambda: up.state().bytes_done > 300_000, 2), up.state()
+        assert up.queue.get(eid).bytes_confirmed < 300_000
         recording.set()
         time.sleep(2.0)  # past the once-a-second check
         sent = up._client.bytes_sent

@@ -377,6 +377,11 @@ class Uploader:
                 self._samples.append((time.monotonic(), done))
             self.queue.update(entry.episode_id, bytes_confirmed=done)
 
+        def sent(position: int) -> None:  # within a chunk: for the bar and the rate, not the queue
+            with self._lock:
+                self._current_done = before + position
+                self._samples.append((time.monotonic(), before + position))
+
         for _ in range(3):
             if url is None or not self._client.owns(url):  # a changed server_url: old URLs are not its
                 created = self._client.create(length, meta)
@@ -385,7 +390,7 @@ class Uploader:
                 url = created.url
                 self.queue.update(entry.episode_id, **{url_field: url})  # durable before any byte goes
             try:
-                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now)
+                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent)
                 return False
             except TusError as e:
                 if e.kind != GONE:

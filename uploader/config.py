@@ -35,7 +35,7 @@ class UploadConfig:
     # A file holding this device's bearer token (never the token itself: configs get copied and
     # committed). Relative paths are relative to the config file's folder.
     token_file: Path
-    chunk_mib: int = 32  # one PATCH (the server fsyncs at its end); with chunk_checksum, what a drop costs
+    chunk_mib: int = 256  # one PATCH (the server fsyncs at its end); with chunk_checksum, what a drop costs
     # An sha256 per PATCH (tus checksum extension): a chunk damaged in transit costs that chunk, not
     # the episode. Off by default: over https TLS already refuses damaged records, and the episode's
     # sha256 is verified end to end either way; it costs a second sha256 on both sides.

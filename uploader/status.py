@@ -27,7 +27,7 @@ class EpisodeView:
     episode_id: str
     state: str  # see uploader.queue.STATES
     bytes_total: int  # manifest + MCAP
-    bytes_done: int  # confirmed by the server
+    bytes_done: int  # confirmed by the server; for the episode being sent, how far it has gone
     rate_bps: float  # bytes per second while uploading, else 0
     attempts: int
     last_error: str  # plain words, "" when none

@@ -36,6 +36,7 @@ __all__ = ["Created", "Interrupted", "Source", "TokenBucket", "TusClient", "TusE
 TUS_VERSION = "1.0.0"
 PIECE = 256 * 1024  # what is read from the file and handed to the socket at once
 MAX_REPLY = 1 << 20  # a reply body bigger than this is not one of ours (episode JSON is < 1 KB)
+SENT_REPORT_S = 0.25  # how often on_sent() hears how far a chunk has gone
 PAUSE_CHECK_S = 1.0  # how often pause_now() is asked while a chunk goes out (a data-root scan)
 MAX_CHECKSUM_RETRIES = 5  # the same chunk refused this often in a row: the file changes under us
 
@@ -180,7 +181,7 @@ class TusClient:
     """Requests to one tus server. Not thread-safe: one worker thread owns it."""
 
     def __init__(self, server_url: str, token: str, *, connect_timeout_s: float = 10.0, read_timeout_s: float = 60.0,
-                 chunk_bytes: int = 32 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None,
+                 chunk_bytes: int = 256 * 2**20, limiter: TokenBucket | None = None, ca_file: Path | None = None,
                  chunk_checksum: bool = False) -> None:
         self.base = server_url.rstrip("/") + "/"
         self.files_url = urljoin(self.base, "files/")
@@ -272,9 +273,11 @@ class TusClient:
         raise e  # not a network problem: a bug, let it show
 
     def _request(self, method: str, url: str, headers: dict[str, str] | None = None, source: Source | None = None,
-                 offset: int = 0, n: int = 0, pause_now: Callable[[], bool] | None = None) -> tuple[int, dict[str, str], bytes]:
+                 offset: int = 0, n: int = 0, pause_now: Callable[[], bool] | None = None,
+                 on_sent: Callable[[int], None] | None = None) -> tuple[int, dict[str, str], bytes]:
         """One request (body: `n` bytes of `source` from `offset`); (status, lower-case headers, body).
-        pause_now() is asked while the body goes out; True ends the request there (Interrupted)."""
+        pause_now() is asked while the body goes out; True ends the request there (Interrupted).
+        on_sent(position) says a few times a second how far the body has gone (not confirmed yet)."""
         if not self.owns(url):
             raise TusError(f"the server pointed to {url}, which is not {self.base}: not sending the token there", REFUSED)
         p = urlsplit(url)
@@ -291,7 +294,8 @@ class TusClient:
             sent_error: BaseException | None = None
             if source is not None and n:
                 try:
-                    asked = time.monotonic()
+                    asked = told = time.monotonic()
+                    position = offset
                     for piece in source.pieces(offset, n):
                         if pause_now is not None and time.monotonic() - asked >= PAUSE_CHECK_S:
                             asked = time.monotonic()
@@ -301,6 +305,10 @@ class TusClient:
                             self.limiter.take(len(piece))
                         conn.send(piece)
                         self.bytes_sent += len(piece)
+                        position += len(piece)
+                        if on_sent is not None and time.monotonic() - told >= SENT_REPORT_S:
+                            told = time.monotonic()
+                            on_sent(position)
                 except (ConnectionError, ssl.SSLError) as e:
                     sent_error = e  # the server may have answered early (401, 413) and closed: read that
             try:
@@ -377,7 +385,8 @@ class TusClient:
             raise TusError(f"the server says offset {offset}", REFUSED, status)
         return offset, length
 
-    def patch(self, url: str, offset: int, source: Source, n: int, pause_now: Callable[[], bool] | None = None) -> int:
+    def patch(self, url: str, offset: int, source: Source, n: int, pause_now: Callable[[], bool] | None = None,
+              on_sent: Callable[[int], None] | None = None) -> int:
         """Send `n` bytes of `source` at `offset`; the new offset the server reports."""
         headers = {"Content-Type": "application/offset+octet-stream", "Upload-Offset": str(offset)}
         if self.checksums:
@@ -385,7 +394,7 @@ class TusClient:
             for piece in source.pieces(offset, n):
                 h.update(piece)
             headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
-        status, reply, body = self._request("PATCH", url, headers, source, offset, n, pause_now)
+        status, reply, body = self._request("PATCH", url, headers, source, offset, n, pause_now, on_sent)
         if status not in (200, 204):
             raise _status_error(status, body, reply, "sending a chunk")
         try:
@@ -397,10 +406,12 @@ class TusClient:
         return new
 
     def upload(self, url: str, source: Source, length: int, on_progress: Callable[[int], None] | None = None,
-               keep_going: Callable[[], bool] | None = None, pause_now: Callable[[], bool] | None = None) -> None:
+               keep_going: Callable[[], bool] | None = None, pause_now: Callable[[], bool] | None = None,
+               on_sent: Callable[[int], None] | None = None) -> None:
         """Send the rest of `source` to the upload at `url`, from the offset the server has.
 
-        keep_going() is asked between chunks, pause_now() once a second within one.
+        keep_going() is asked between chunks, pause_now() once a second within one; on_progress gets
+        the offsets the server confirms, on_sent (for display) how far a chunk has gone meanwhile.
         Raises TusError (GONE: create a new upload), Interrupted when either says stop."""
         offset, server_length = self.head(url)
         if server_length is not None and server_length != length:
@@ -415,7 +426,7 @@ class TusClient:
                 raise Interrupted()
             n = min(self.chunk_bytes, length - offset)
             try:
-                offset = self.patch(url, offset, source, n, pause_now)
+                offset = self.patch(url, offset, source, n, pause_now, on_sent)
                 refused = 0
             except TusError as e:
                 if e.status == 409 or e.kind == CHECKSUM:  # out of step or damaged: ask where it is, go on
