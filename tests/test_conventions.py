@@ -24,7 +24,7 @@ from contract.wrist_cube import CUBE_EDGE_M, R_CUBE_GLOVE, WRIST_OFFSET_M, wrist
 from contract.reader import EpisodeReader
 from trainer.hands.model import HandModel
 from trainer.process.align import interp_poses
-from trainer.process.config import ProcessConfig
+from trainer.process.config import FilterConfig, ProcessConfig
 from trainer.process.dataset import Dataset
 from trainer.process.representation import rot6d_to_matrix
 from trainer.process.retarget import retarget_episode
@@ -35,6 +35,8 @@ from tests.conftest import CONFIGS
 OFFSET = np.asarray(WRIST_OFFSET_M)
 SIDES = ("left", "right")
 TURNS = {axis: Rotation.from_rotvec(np.pi / 2 * np.eye(3)[k]).as_matrix() for k, axis in enumerate("xyz")}
+SECONDS = 2.0  # per episode: 60 dataset steps at 30 Hz, enough for the medians and p95s compared below
+MIN_STEPS = int(0.9 * SECONDS * 30)  # steps compared: all but those at the ends (interpolation range)
 
 
 class _TurnedWorld(SimWorld):
@@ -61,9 +63,11 @@ def _episode(root: Path, turn: np.ndarray) -> dict:
     clock = VirtualClock()
     ctx = DeviceContext(clock=clock, sides=tuple(rig.sides), world=world, epoch_mono_ns=clock.mono_ns())
     devices = [make_device(c, ctx) for c in rig.devices]
-    manifest, = record_episodes(Recorder(recorder_settings(rig), devices, clock), 1, 3.0)
+    manifest, = record_episodes(Recorder(recorder_settings(rig), devices, clock), 1, SECONDS)
     RawStore(root / "store").import_recorder_data(root / "rec")
-    summary = process_store(root / "store", ProcessConfig(), workers=0, progress=False)
+    # The quality filter drops episodes under 2 s, and a 2 s recording measures a hair less: let it through.
+    config = ProcessConfig(filters=FilterConfig(min_duration_s=1.0))
+    summary = process_store(root / "store", config, workers=0, progress=False)
     assert summary.kept, summary.outcomes
     ds = Dataset(root / "store" / "datasets" / "human-bimanual.zarr")
     assert list(ds.attrs["sides"]) == list(SIDES)
@@ -93,7 +97,7 @@ def test_turning_the_cube_about_a_wrist_axis_turns_the_dataset_ee_pose_the_same_
     base, turned, turn = episodes["none"], episodes[axis], TURNS[axis]
     for s, side in enumerate(SIDES):
         ok, p, R = _at(turned, base["since_start"], s)
-        assert ok.sum() >= 80, ok.sum()  # steps compared (3 s at 30 Hz)
+        assert ok.sum() >= MIN_STEPS, ok.sum()  # steps compared
         R0, p0 = base["R"][ok, s], base["p"][ok, s]
         # The change seen from the wrist itself (R0^T R) is the turn, about the same (wrist) axis.
         seen = Rotation.from_matrix(np.swapaxes(R0, 1, 2) @ R)
@@ -120,7 +124,7 @@ def test_the_dataset_ee_pose_is_the_wrist_with_the_cube_axes_in_the_camera_frame
             t = np.array([m.publish_time_ns for m in msgs], np.int64)
             p, q, ok = interp_poses(t, np.stack([m.payload.position for m in msgs]),
                                     np.stack([m.payload.orientation for m in msgs]), ep["t"])
-            assert ok.sum() >= 80
+            assert ok.sum() >= MIN_STEPS
             rot = np.degrees((Rotation.from_quat(q[ok]).inv() * Rotation.from_matrix(ep["R"][ok, s])).magnitude())
             dist = np.linalg.norm(p[ok] - ep["p"][ok, s], axis=1) * 1000
             assert np.median(rot) < 1.0 and np.median(dist) < 5.0, (side, np.median(rot), np.median(dist))

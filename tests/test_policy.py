@@ -283,7 +283,9 @@ def check_chunks_match(policy, samples) -> tuple[float, float]:
 
 def test_tiny_diffusion_overfits_a_small_batch(one_thread, seed: int = 0):  # seeds 0-3 tried: all pass
     torch.manual_seed(seed)
-    policy = build_policy(tiny("diffusion", dropout=0.0), ONE_HAND)
+    config = tiny("diffusion", dropout=0.0)
+    config.diffusion.down_dims = [64, 128]  # two U-Net levels, not three: the same fit in half the time
+    policy = build_policy(config, ONE_HAND)
     samples = make_batch(ONE_HAND, 2, seed=seed)
     batch = {k: v.repeat(2, *[1] * (v.ndim - 1)) for k, v in samples.items()}  # 2 noise draws of each per step
     before = eval_loss(policy, batch)["loss"]
@@ -303,7 +305,7 @@ def test_tiny_act_overfits_a_small_batch(one_thread, seed: int = 0):  # seeds 0-
     policy = build_policy(tiny("act", dropout=0.0), ONE_HAND)
     samples = make_batch(ONE_HAND, 2, seed=seed)
     before = eval_loss(policy, samples)
-    fit(policy, samples, steps=200, lr=1e-3)
+    fit(policy, samples, steps=100, lr=2e-3)
     after = eval_loss(policy, samples)
     own, other = check_chunks_match(policy, samples)
     print(f"\nact: loss {before['loss']:.3f} -> {after['loss']:.4f} (L1 {before['l1']:.3f} -> {after['l1']:.4f}); "

@@ -14,10 +14,9 @@ import zarr
 
 from app.config import load_rig_config
 from app.wiring import simulate_rig
-from contract.manifest import read_manifest, write_manifest
 from trainer.process.config import ProcessConfig
 from trainer.process.runner import process_store
-from trainer.store import RawStore, sha256_file
+from trainer.store import RawStore
 from tests.conftest import CONFIGS
 
 
@@ -29,36 +28,16 @@ def _simulate(root: Path, config: str, episodes: int, seconds: float, **sim) -> 
 
 
 @pytest.fixture(scope="module")
-def recorded(tmp_path_factory) -> Path:
-    """A recorder data folder: 2 good human episodes, 1 heavily occluded, 2 robot episodes."""
-    root = tmp_path_factory.mktemp("recorded")
-    _simulate(root, "sim-single.yaml", 2, 6.0)
-    _simulate(root, "sim-single.yaml", 1, 6.0, occlusion_share=0.7, seed=5)
-    _simulate(root, "sim-robot.yaml", 2, 4.0)
-    return root
+def recorded(processed_store) -> Path:
+    """The recorder data folder of the shared store (tests/conftest.py): 2 good human episodes, 1 heavily
+    occluded, 2 robot episodes."""
+    return processed_store.recorded
 
 
 @pytest.fixture(scope="module")
-def processed(recorded, tmp_path_factory):
-    store = tmp_path_factory.mktemp("store")
-    report = RawStore(store).import_recorder_data(recorded)
-    assert len(report.imported) == 5 and not report.failed
-    _add_bad_files(store)
-    summary = process_store(store, ProcessConfig(), workers=0, progress=False)
-    return store, summary
-
-
-def _add_bad_files(store: Path) -> None:
-    """A truncated, an empty and a garbage episode, each with a manifest that matches its bytes."""
-    good = RawStore(store).episodes()[0]
-    folder = good.path.parent
-    data = good.path.read_bytes()
-    for name, content in (("trunc-001", data[: len(data) // 3]), ("empty-001", b""), ("junk-001", b"\x89junk" * 999)):
-        f = folder / f"{name}.mcap"
-        f.write_bytes(content)
-        m = read_manifest(good.path.with_suffix(".json"))
-        m.episode_id, m.file, m.sha256, m.bytes = name, f.name, sha256_file(f), len(content)
-        write_manifest(f.with_suffix(".json"), m)
+def processed(processed_store):
+    """The shared store (read-only) with a truncated, an empty and a garbage file, and its summary."""
+    return processed_store.store, processed_store.summary
 
 
 def test_kept_rejected_and_reasons(processed):
@@ -122,8 +101,10 @@ def test_dataset_reads_back_with_the_documented_layout(processed):
     assert (summary.report.parent / "tracked_share.png").exists()
 
 
-def test_rerun_is_incremental(processed):
-    store, first = processed
+def test_rerun_is_incremental(processed, tmp_path):
+    shared, first = processed
+    store = tmp_path / "store"
+    shutil.copytree(shared, store)  # a rerun rewrites the report: not in the shared store
     again = process_store(store, ProcessConfig(), workers=0, progress=False)
     assert again.processed == 0 and again.skipped == len(first.outcomes)
     assert again.kept == first.kept

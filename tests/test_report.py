@@ -14,50 +14,17 @@ from pathlib import Path
 import cv2
 import pytest
 
-from app.config import load_rig_config
-from app.wiring import simulate_rig
-from contract.manifest import read_manifest, write_manifest
 from trainer.process import report
-from trainer.process.config import ProcessConfig
 from trainer.process.dataset import Dataset
 from trainer.process.report_data import FILLED, LOST, concern, load_episode, reason_category, step_classes
-from trainer.process.runner import process_store
-from trainer.store import RawStore, sha256_file
-from tests.conftest import CONFIGS
-
-
-def _simulate(root: Path, config: str, episodes: int, seconds: float, **sim) -> None:
-    rig = load_rig_config(CONFIGS / config, root)
-    for k, v in sim.items():
-        setattr(rig.simulation, k, v)
-    simulate_rig(rig, episodes, seconds)
-
-
-def _add_truncated(store: Path) -> None:
-    """A third of a good episode's bytes, with a manifest that matches them: rejected as corrupt."""
-    good = RawStore(store).episodes()[0]
-    f = good.path.parent / "trunc-001.mcap"
-    data = good.path.read_bytes()
-    f.write_bytes(data[: len(data) // 3])
-    m = read_manifest(good.path.with_suffix(".json"))
-    m.episode_id, m.file, m.sha256, m.bytes = "trunc-001", f.name, sha256_file(f), f.stat().st_size
-    write_manifest(f.with_suffix(".json"), m)
 
 
 @pytest.fixture(scope="module")
-def processed(tmp_path_factory):
-    """2 human episodes with short occlusions (kept, with gap-filled steps), 1 mostly occluded
-    (rejected), 1 robot episode, 1 truncated file; processed in this process."""
-    rec = tmp_path_factory.mktemp("rec")
-    _simulate(rec, "sim-single.yaml", 2, 3.0, occlusion_share=0.15, seed=2)
-    _simulate(rec, "sim-single.yaml", 1, 3.0, occlusion_share=0.7, seed=5)
-    _simulate(rec, "sim-robot.yaml", 1, 3.0)
-    store = tmp_path_factory.mktemp("store")
-    RawStore(store).import_recorder_data(rec)
-    _add_truncated(store)
-    config = ProcessConfig()
-    summary = process_store(store, config, workers=0, progress=False)
-    return store, summary, config
+def processed(processed_store):
+    """The shared store (tests/conftest.py; read-only: reports are written elsewhere): 2 human episodes
+    with short occlusions (kept, with gap-filled steps), 1 mostly occluded (rejected), 2 robot episodes,
+    a truncated, an empty and a garbage file (rejected as corrupt); processed in this process."""
+    return processed_store.store, processed_store.summary, processed_store.config
 
 
 class _Links(HTMLParser):
@@ -98,7 +65,7 @@ def test_the_page_links_only_images_that_exist_and_decode(processed):
         assert href.startswith("#") and href[1:] in links.ids, href
     # Per kept episode a figure and a strip of thumbnails; per human dataset its error figure.
     kept = summary.kept
-    assert sum(s.startswith("ep_") for s in links.images) == len(kept) == 3
+    assert sum(s.startswith("ep_") for s in links.images) == len(kept) == 4
     assert sum(s.startswith("thumbs_") for s in links.images) == len(kept)
     assert any(s.startswith("errors_human-right_") for s in links.images)
 
@@ -121,13 +88,13 @@ def test_thumbnails_are_palm_frames_from_the_dataset(processed):
 def test_every_episode_and_every_rejection_reason_appears(processed):
     _, summary, _ = processed
     text = summary.report.read_text()
-    assert len(summary.outcomes) == 5
+    assert len(summary.outcomes) == 8
     for eid, r in summary.outcomes.items():
         assert html.escape(eid) in text, eid
         for reason in r["reasons"]:
             assert html.escape(reason) in text, reason
     rejected = summary.rejected
-    assert len(rejected) == 2 and "trunc-001" in rejected
+    assert len(rejected) == 4 and {"trunc-001", "empty-001", "junk-001"} <= set(rejected)
     counts = Counter(reason_category(x) for reasons in rejected.values() for x in reasons)
     assert set(counts) == {"wrist tracked in only N% of the episode", "corrupt or truncated file"}
     for category, n in counts.items():

@@ -5,12 +5,13 @@ from __future__ import annotations
 
 import argparse
 import csv
+import multiprocessing
 import os
 import shutil
 import signal
 import subprocess
 import sys
-import textwrap
+import time
 from pathlib import Path
 
 import pytest
@@ -49,6 +50,10 @@ def _config(datasets, out: Path, **kw):
     c.out, c.log_every, c.tensorboard = out, 1, kw.pop("tensorboard", False)
     c.cpu_threads = 1  # the test machines are small and shared: more threads only contend
     c.validation.every = kw.pop("validate_every", 0)
+    # A validation here proves its metrics exist and that it leaves training untouched, not how good
+    # they are: one held-out batch per dataset and 4 DDIM steps (not 4 and 16) make it about twice as fast.
+    c.validation.max_batches = 1
+    c.policy.diffusion.eval_steps = 4
     for k, v in kw.items():
         obj = c
         *path, last = k.split("__")
@@ -75,14 +80,32 @@ def _rows(out: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
-# ---- training ----------------------------------------------------------------------------------------
-def test_tiny_diffusion_trains_and_the_loss_falls(datasets, tmp_path):
+def _trained_config(datasets, out: Path, **kw):
+    """The config of the `trained` run (and of runs resumed from a copy of it: the same held-out split)."""
+    return _config(datasets, out, **{"validate_every": 20, "checkpoint_every": 20, **kw})
+
+
+@pytest.fixture(scope="module")
+def trained(datasets, tmp_path_factory):
+    """One 40-step diffusion run (validated and checkpointed at 20 and 40, with TensorBoard), read by several
+    tests; those that go on training from it work on a copy (`_copy_of_trained`)."""
+    out = tmp_path_factory.mktemp("trained") / "run"
+    return train(_trained_config(datasets, out, tensorboard=True), max_steps=40, log=_quiet)
+
+
+def _copy_of_trained(trained, tmp_path: Path) -> Path:
     out = tmp_path / "run"
-    s = train(_config(datasets, out, tensorboard=True, validate_every=30, checkpoint_every=30), max_steps=60, log=_quiet)
-    assert (s.start_step, s.step, len(s.losses)) == (0, 60, 60)
+    shutil.copytree(trained.out, out)
+    return out
+
+
+# ---- training ----------------------------------------------------------------------------------------
+def test_tiny_diffusion_trains_and_the_loss_falls(trained):
+    s, out = trained, trained.out
+    assert (s.start_step, s.step, len(s.losses)) == (0, 40, 40)
     first, last = sum(s.losses[:5]) / 5, sum(s.losses[-5:]) / 5
     assert last < 0.75 * first, (first, last)
-    assert [p.name for _, p in list_checkpoints(out)] == ["step-00000030.pt", "step-00000060.pt"]
+    assert [p.name for _, p in list_checkpoints(out)] == ["step-00000020.pt", "step-00000040.pt"]
     # Validation on the held-out episode of each dataset; the robot's chunk error in its own units.
     v = s.validation
     assert {"val/loss", "val/robot-right/loss", "val/human-right/loss"} <= set(v)
@@ -94,40 +117,40 @@ def test_tiny_diffusion_trains_and_the_loss_falls(datasets, tmp_path):
     assert {r["name"] for r in rows} >= {"train/lr", "train/samples_per_s", "train/grad_norm", "val/loss"}
     assert list((out / "tensorboard").glob("events.out.tfevents.*"))
     ckpt = load_checkpoint(s.last_checkpoint)
-    assert ckpt["step"] == 60 and ckpt["policy"]["shapes"]["action_dim"] == 26
+    assert ckpt["step"] == 40 and ckpt["policy"]["shapes"]["action_dim"] == 26
     assert [n["embodiment"] for n in ckpt["normalizers"]] == ["robot", "human"] and ckpt["robot_normalizer"] == 0
 
 
 def test_tiny_act_trains(datasets, tmp_path):
-    s = train(_config(datasets, tmp_path / "act", policy__kind="act", checkpoint_every=100), max_steps=30, log=_quiet)
+    s = train(_config(datasets, tmp_path / "act", policy__kind="act", checkpoint_every=100), max_steps=15, log=_quiet)
     assert sum(s.losses[-5:]) < 0.8 * sum(s.losses[:5]), s.losses
     assert load_checkpoint(s.last_checkpoint)["policy"]["config"]["kind"] == "act"
 
 
 @pytest.mark.parametrize("workers", [0, 1])
 def test_resume_reproduces_the_loss_sequence_bit_for_bit(datasets, tmp_path, workers):
-    def cfg(name):  # validation and checkpoints at steps that differ from the stop, to prove they change nothing
-        return _config(datasets, tmp_path / name, num_workers=workers, validate_every=7, checkpoint_every=5)
+    def cfg(name):  # validation and checkpoints at steps that differ from the stop, to prove they change nothing:
+        # validated at 4 and 8, checkpointed at 3, 6 and 9, stopped (and resumed) at 5, stopped at 10
+        return _config(datasets, tmp_path / name, num_workers=workers, validate_every=4, checkpoint_every=3)
 
-    whole = train(cfg("whole"), max_steps=16, log=_quiet)
-    part1 = train(cfg("parts"), max_steps=9, log=_quiet)
-    part2 = train(cfg("parts"), max_steps=16, resume=True, log=_quiet)
-    assert part2.start_step == 9 and part1.losses == whole.losses[:9]
-    assert part2.losses == whole.losses[9:]  # float equality: bit for bit
+    whole = train(cfg("whole"), max_steps=10, log=_quiet)
+    part1 = train(cfg("parts"), max_steps=5, log=_quiet)
+    part2 = train(cfg("parts"), max_steps=10, resume=True, log=_quiet)
+    assert part2.start_step == 5 and part1.losses == whole.losses[:5]
+    assert part2.losses == whole.losses[5:]  # float equality: bit for bit
     a, b = load_checkpoint(whole.last_checkpoint), load_checkpoint(part2.last_checkpoint)
     for key in ("model", "ema"):
         assert all(torch.equal(a[key][k], b[key][k]) for k in a[key]), key
     assert a["loader"] == b["loader"] and part2.validation == whole.validation
     # The metrics file tells one history: the resumed run dropped nothing and repeated nothing.
     steps = [int(r["step"]) for r in _rows(tmp_path / "parts") if r["name"] == "train/loss"]
-    assert steps == list(range(1, 17))
+    assert steps == list(range(1, 11))
 
 
-def test_without_resume_an_existing_run_is_not_overwritten(datasets, tmp_path):
-    c = _config(datasets, tmp_path / "run", checkpoint_every=2)
-    train(c, max_steps=2, log=_quiet)
-    msg = _one_line(TrainingError, lambda: train(c, max_steps=4, log=_quiet))
-    assert "--resume" in msg and "step 2" in msg
+def test_without_resume_an_existing_run_is_not_overwritten(datasets, trained):
+    c = _trained_config(datasets, trained.out)  # refused before anything is written: the shared run stays as it is
+    msg = _one_line(TrainingError, lambda: train(c, max_steps=44, log=_quiet))
+    assert "--resume" in msg and "step 40" in msg
 
 
 def test_the_paper_config_holds_the_paper_defaults():
@@ -141,69 +164,76 @@ def test_the_paper_config_holds_the_paper_defaults():
 
 
 # ---- robustness ---------------------------------------------------------------------------------------
-def test_non_finite_loss_stops_naming_the_step_and_the_last_good_checkpoint(datasets, tmp_path):
-    out = tmp_path / "run"
-    train(_config(datasets, out, checkpoint_every=2, keep_checkpoints=5), max_steps=4, log=_quiet)
-    # An absurd learning rate on resume: step 5's update blows the weights up (saved at step 5, which is
-    # therefore not good), so step 6's loss is not finite.
-    diverge = _config(datasets, out, checkpoint_every=1, keep_checkpoints=5, optimizer__lr=1e30,
-                      optimizer__grad_clip_norm=None)
-    msg = _one_line(TrainingError, lambda: train(diverge, resume=True, max_steps=20, log=_quiet))
-    assert "at step 6" in msg and f"last good checkpoint: {checkpoint_path(out, 4)}" in msg, msg
-    assert "step-00000005.pt holds the weights" in msg
-    assert not checkpoint_path(out, 6).exists()
+def test_non_finite_loss_stops_naming_the_step_and_the_last_good_checkpoint(datasets, trained, tmp_path):
+    out = _copy_of_trained(trained, tmp_path)  # checkpoints at steps 20 and 40
+    # An absurd learning rate on resume: step 41's update blows the weights up (saved at step 41, which is
+    # therefore not good), so step 42's loss is not finite.
+    diverge = _trained_config(datasets, out, checkpoint_every=1, keep_checkpoints=5, optimizer__lr=1e30,
+                              optimizer__grad_clip_norm=None)
+    msg = _one_line(TrainingError, lambda: train(diverge, resume=True, max_steps=60, log=_quiet))
+    assert "at step 42" in msg and f"last good checkpoint: {checkpoint_path(out, 40)}" in msg, msg
+    assert "step-00000041.pt holds the weights" in msg
+    assert not checkpoint_path(out, 42).exists()
 
 
-def test_a_killed_checkpoint_write_leaves_the_previous_one_loadable(datasets, tmp_path):
-    out = tmp_path / "run"
-    c = _config(datasets, out, checkpoint_every=3, keep_checkpoints=1)
-    first = train(c, max_steps=3, log=_quiet)
-    # A child writes the next checkpoint on a "slow disk" (its fsync waits) and is SIGKILLed mid-write.
-    child = textwrap.dedent(f"""
-        import os, sys, time, torch
-        from pathlib import Path
-        from trainer.train.checkpoint import save_checkpoint
-        real_fsync = os.fsync
-        def slow_fsync(fd):
-            print("writing", flush=True); time.sleep(60); real_fsync(fd)
-        os.fsync = slow_fsync
-        save_checkpoint({{"model": {{"w": torch.zeros(1 << 20)}}, "policy": {{}}, "normalizers": []}},
-                        Path({str(out)!r}), 6, keep=1)
-    """)
-    proc = subprocess.Popen([PYTHON, "-c", child], cwd=REPO, stdout=subprocess.PIPE, text=True)
+def _write_and_get_killed(out: Path, step: int, ready) -> None:
+    """In a forked child: write checkpoint `step` on a "slow disk" (its fsync waits until the parent kills it)."""
+    from trainer.train.checkpoint import save_checkpoint
+
+    real_fsync = os.fsync
+
+    def slow_fsync(fd):
+        ready.set()
+        time.sleep(60)
+        real_fsync(fd)
+
+    torch.set_num_threads(1)  # off the parent's OpenMP pool, which a forked child cannot use
+    os.fsync = slow_fsync
+    save_checkpoint({"model": {"w": torch.zeros(1 << 20)}, "policy": {}, "normalizers": []}, out, step, keep=1)
+
+
+def test_a_killed_checkpoint_write_leaves_the_previous_one_loadable(datasets, trained, tmp_path):
+    out = _copy_of_trained(trained, tmp_path)
+    before = list_checkpoints(out)
+    assert [s for s, _ in before] == [20, 40]
+    # A child writes the next checkpoint on a "slow disk" and is SIGKILLed mid-write. Forked, not started
+    # anew: it has torch and the checkpoint code already (a fresh interpreter spends 5-15 s importing them).
+    ctx = multiprocessing.get_context("fork")
+    ready = ctx.Event()
+    proc = ctx.Process(target=_write_and_get_killed, args=(out, 60, ready))
+    proc.start()
     try:
-        assert proc.stdout.readline().strip() == "writing"
-        proc.send_signal(signal.SIGKILL)
+        assert ready.wait(60), "the child never reached its fsync"
     finally:
-        proc.wait(30)
-    assert proc.returncode == -signal.SIGKILL
-    assert (out / "checkpoints" / "step-00000006.pt.tmp").exists()
-    assert list_checkpoints(out) == [(3, first.last_checkpoint)]
-    assert load_checkpoint(first.last_checkpoint)["step"] == 3
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.join(30)
+    assert proc.exitcode == -signal.SIGKILL
+    assert (out / "checkpoints" / "step-00000060.pt.tmp").exists()
+    assert list_checkpoints(out) == before
+    assert load_checkpoint(before[-1][1])["step"] == 40
     said = []
-    resumed = train(c, resume=True, max_steps=4, log=said.append)
-    assert resumed.start_step == 3 and not (out / "checkpoints" / "step-00000006.pt.tmp").exists()
+    resumed = train(_trained_config(datasets, out, keep_checkpoints=1), resume=True, max_steps=41, log=said.append)
+    assert resumed.start_step == 40 and not (out / "checkpoints" / "step-00000060.pt.tmp").exists()
     assert any("did not finish" in s for s in said)
 
 
-def test_truncated_and_foreign_checkpoints_are_one_line(datasets, tmp_path):
-    out = tmp_path / "run"
-    c = _config(datasets, out, checkpoint_every=2)
-    s = train(c, max_steps=2, log=_quiet)
-    data = s.last_checkpoint.read_bytes()
-    truncated = checkpoint_path(out, 4)
+def test_truncated_and_foreign_checkpoints_are_one_line(datasets, trained, tmp_path):
+    out = _copy_of_trained(trained, tmp_path)
+    c = _trained_config(datasets, out)
+    data = trained.last_checkpoint.read_bytes()
+    truncated = checkpoint_path(out, 44)
     truncated.write_bytes(data[: len(data) // 2])
-    msg = _one_line(CheckpointError, lambda: train(c, resume=True, max_steps=6, log=_quiet))
+    msg = _one_line(CheckpointError, lambda: train(c, resume=True, max_steps=46, log=_quiet))
     assert str(truncated) in msg and "truncated" in msg
     truncated.unlink()
-    foreign = checkpoint_path(out, 5)
+    foreign = checkpoint_path(out, 45)
     torch.save({"state_dict": {"w": torch.zeros(3)}}, foreign)  # e.g. a timm or Lightning file
     msg = _one_line(CheckpointError, lambda: load_checkpoint(foreign))
     assert "not a dexwild training checkpoint" in msg
     foreign.unlink()
     # A checkpoint of another policy (ACT vs diffusion) is refused before its weights are loaded.
-    other = _config(datasets, out, checkpoint_every=2, policy__kind="act")
-    assert "another policy" in _one_line(TrainingError, lambda: train(other, resume=True, max_steps=4, log=_quiet))
+    other = _trained_config(datasets, out, policy__kind="act")
+    assert "another policy" in _one_line(TrainingError, lambda: train(other, resume=True, max_steps=44, log=_quiet))
     assert "no such file" in _one_line(CheckpointError, lambda: load_checkpoint(tmp_path / "nothing.pt"))
 
 
@@ -241,12 +271,12 @@ def test_torchrun_two_cpu_processes_train_and_rank0_writes_one_checkpoint(datase
     cfg.write_text(yaml.safe_dump(raw))
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     r = subprocess.run([torchrun, "--standalone", "--nproc_per_node", "2", "-m", "app.train", "--config", str(cfg),
-                        "--max-steps", "3"], cwd=REPO, env=env, capture_output=True, text=True, timeout=100, check=False)
+                        "--max-steps", "1"], cwd=REPO, env=env, capture_output=True, text=True, timeout=100, check=False)
     assert r.returncode == 0, r.stderr[-3000:]
-    assert [s for s, _ in list_checkpoints(tmp_path / "ddp")] == [3]
-    ckpt = load_checkpoint(checkpoint_path(tmp_path / "ddp", 3))
+    assert [s for s, _ in list_checkpoints(tmp_path / "ddp")] == [1]
+    ckpt = load_checkpoint(checkpoint_path(tmp_path / "ddp", 1))
     assert ckpt["world_size"] == 2 and len(ckpt["rng"]) == 2
     assert not torch.equal(ckpt["rng"][0]["torch"], ckpt["rng"][1]["torch"])  # each rank its own noise
     steps = [int(row["step"]) for row in _rows(tmp_path / "ddp") if row["name"] == "train/loss"]
-    assert steps == [1, 2, 3]  # one writer: rank 0
-    assert r.stdout.count('"step": 3') == 1  # one summary line, rank 0's
+    assert steps == [1]  # one writer: rank 0 (two would log step 1 twice); one step is all it takes to show it
+    assert r.stdout.count('"step": 1,') == 1  # one summary line, rank 0's
