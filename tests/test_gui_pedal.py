@@ -398,8 +398,14 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     rig.wait(lambda: not rig.windows(VIEW_TITLE), "the tracking view closed")
 
     # Closing the window while recording asks, and the episode goes on meanwhile.
-    rig.close_window(window)
-    rig.wait(lambda: bool(rig.windows(CLOSE_TITLE)), "the close question")
+    for _ in range(4):  # one close message in ~15 runs under load went unanswered: ask again, as a person would
+        rig.close_window(window)
+        end = time.monotonic() + 5.0
+        while not rig.windows(CLOSE_TITLE) and time.monotonic() < end:
+            time.sleep(0.05)
+        if rig.windows(CLOSE_TITLE):
+            break
+    rig.wait(lambda: bool(rig.windows(CLOSE_TITLE)), "the close question", timeout=1.0)
     rig.shot("close-question")
     assert rig.status()["state"] == "recording" and rig.windows(TITLE) == [window]
 
