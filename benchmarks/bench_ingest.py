@@ -318,6 +318,7 @@ def main() -> None:
             results: dict[str, list[tuple[float, float, float]]] = {name: [] for name in variants}
             for k in range(args.repeat):  # in turn, so that a busy moment of the machine hits all alike
                 for name, run in variants.items():
+                    os.sync()  # the previous variant's dirty pages must not be written back on this one's time
                     wall, cpu, client_cpu, total = run(k)
                     results[name].append((total / wall / MB, cpu / (total / 1e9), client_cpu / (total / 1e9)))
                 shutil.rmtree(root / "store" / "raw", ignore_errors=True)  # keep the disk use flat
