@@ -321,7 +321,11 @@ def main() -> None:
                     os.sync()  # the previous variant's dirty pages must not be written back on this one's time
                     wall, cpu, client_cpu, total = run(k)
                     results[name].append((total / wall / MB, cpu / (total / 1e9), client_cpu / (total / 1e9)))
-                shutil.rmtree(root / "store" / "raw", ignore_errors=True)  # keep the disk use flat
+                    # Each variant starts from the same disk: the PUT rewrites its same 40 files, so the
+                    # stored episodes go too (left to pile up, they slowed the next GB by a third here).
+                    shutil.rmtree(root / "store" / "raw", ignore_errors=True)
+                    for f in (root / "store" / "put").iterdir():
+                        f.unlink()
             rates = {name: float(np.median([r[0] for r in rows])) for name, rows in results.items()}
             base = rates["PUT (baseline)"]
             print(f"{'variant':26s} {'MB/s':>8s} {'x PUT':>6s} {'server CPU-s/GB':>16s} {'client CPU-s/GB':>16s}"
