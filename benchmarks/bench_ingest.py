@@ -2,11 +2,15 @@
 HTTP PUT of the same bytes on the same server stack (FastAPI/Starlette under uvicorn, a PUT route
 added here that streams the body to a file and fsyncs it).
 
-Prints, per variant: MB/s over the whole set (for tus: from the first request to the `stored` answer
-of the last episode, so verification and the move into the raw store are included), the ratio to
-PUT, and the server process's CPU seconds per GB; then the time from the last byte sent to the
-`stored` answer for one large episode, both normally and after a server restart mid-upload (when
-the sha256 must be read back from disk).
+Prints, per variant: MB/s over the whole set (for tus: from an episode's first request to its
+`stored` answer, so verification and the move into the raw store are included), the ratio to PUT,
+the server process's CPU seconds per GB (and the kernel's share of them) and the client's; then the
+time from the last byte sent to the `stored` answer for one large episode, both normally and after a
+server restart mid-upload (when the sha256 must be read back from disk).
+
+The variants take turns episode by episode, in a shuffled order, and each round's ratio compares the
+same episodes: on the 2-core virtual machine this was written on, the kernel's cost of writing to
+fresh pages swings several-fold within seconds, which decided whole-run comparisons by chance.
 
     .venv/bin/python benchmarks/bench_ingest.py [--episodes 20] [--episode-mb 50] [--big-mb 500]
         [--chunk-mb N (default: the uploader's chunk_mib)] [--http httptools|h11] [--repeat 3] [--dir /tmp]
@@ -25,12 +29,14 @@ import hashlib
 import http.client
 import json
 import os
+import random
 import shutil
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -44,6 +50,7 @@ REPO = Path(__file__).resolve().parent.parent
 TOKEN = "dw_bench-token"
 MB = 1_000_000
 BLOCK = 1 << 20
+PUT, CHECKSUM, DEFAULT = "PUT (baseline)", "tus, chunk_checksum: true", "tus (default)"
 
 
 # ---- the server process: the ingest app plus a plain PUT route ----------------------------------
@@ -96,9 +103,10 @@ class ServerProcess:
                 time.sleep(0.05)
         raise SystemExit("the benchmark server did not start")
 
-    def cpu_s(self) -> float:
+    def cpu_s(self) -> tuple[float, float]:
+        """(user, kernel) CPU seconds of the server process so far."""
         t = psutil.Process(self.proc.pid).cpu_times()
-        return t.user + t.system
+        return t.user, t.system
 
     def stop(self) -> None:
         self.proc.terminate()
@@ -201,43 +209,92 @@ def sha_of(path: Path) -> str:
 
 # ---- the runs ------------------------------------------------------------------------------------
 
-def run_put(server: ServerProcess, episodes) -> tuple[float, float, float, int]:
-    """(wall s, server CPU s, client CPU s, bytes)."""
-    cpu0, t0, c0 = server.cpu_s(), time.perf_counter(), time.process_time()
+@dataclass
+class Tally:
+    """What one variant has cost so far: seconds, server user and kernel CPU, client CPU, bytes."""
+
+    wall: float = 0.0
+    server_user: float = 0.0
+    server_kernel: float = 0.0
+    client: float = 0.0
+    bytes: int = 0
+
+    def per_gb(self, x: float) -> float:
+        return x / (self.bytes / 1e9)
+
+    def rate(self) -> float:
+        return self.bytes / self.wall / MB
+
+
+def timed(server: ServerProcess, tally: Tally, send) -> None:
+    """Run send() (which returns the bytes it sent) and add its costs to the tally."""
+    (u0, k0), t0, c0 = server.cpu_s(), time.perf_counter(), time.process_time()
+    n = send()
+    (u1, k1) = server.cpu_s()
+    tally.wall += time.perf_counter() - t0
+    tally.client += time.process_time() - c0
+    tally.server_user += u1 - u0
+    tally.server_kernel += k1 - k0
+    tally.bytes += n
+
+
+def put_episode(server: ServerProcess, conn: http.client.HTTPConnection, episode, tag: str) -> int:
+    """The baseline: the manifest and the MCAP PUT as two new files (an upload server stores each
+    upload as a new file; rewriting the same files each run made the baseline up to twice as fast
+    here, as this machine allocates fresh pages far more slowly than it reuses a truncated file's)."""
+    mcap, manifest, _ = episode
     total = 0
+    for f in (manifest, mcap):
+        size = f.stat().st_size
+        status, _, body, _ = request(server.port, "PUT", f"/put/{tag}-{f.name}", file_blocks(f, 0, size),
+                                     {"Content-Length": str(size)}, conn=conn)
+        assert status == 204, (status, body)
+        total += size
+    return total
+
+
+def tus_episode(client, episode, tag: str) -> int:
+    """Our uploader's tus client (uploader/tus.py), as `dexwild upload` sends an episode: manifest,
+    MCAP, then the server's word that it is stored (verified)."""
+    from uploader.tus import Source
+
+    mcap, manifest, sha = episode
+    episode_id = f"{mcap.stem}-{tag}"
+    m_copy = _renamed_manifest(manifest, episode_id)
+    total = 0
+    for role, path, digest in (("manifest", m_copy, sha_of(m_copy)), ("mcap", _linked(mcap, episode_id), sha)):
+        with Source(path) as source:
+            length = source.size()
+            meta = {"episode_id": episode_id, "role": role, "sha256": digest, "filename": path.name,
+                    "collector": "bench", "location": "loopback", "task": "upload"}
+            client.upload(client.create(length, meta).url, source, length, new=True)
+        total += length
+    assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id
+    return total
+
+
+def run_round(server: ServerProcess, episodes, chunk: int, k: int, tallies: dict[str, Tally]) -> None:
+    """One pass over the episodes: each episode is sent by every variant in a shuffled order before
+    the next episode, so that the machine's slow and fast moments (here: how fast the kernel finds
+    fresh pages, which swings several-fold within seconds) fall on all variants alike."""
+    from uploader.tus import TusClient
+
+    rng = random.Random(k)
     conn = http.client.HTTPConnection("127.0.0.1", server.port, timeout=600, blocksize=BLOCK)
-    for mcap, manifest, _ in episodes:
-        for f in (manifest, mcap):
-            size = f.stat().st_size
-            status, _, body, _ = request(server.port, "PUT", f"/put/{f.name}", file_blocks(f, 0, size),
-                                         {"Content-Length": str(size)}, conn=conn)
-            assert status == 204, (status, body)
-            total += size
-    conn.close()
-    return time.perf_counter() - t0, server.cpu_s() - cpu0, time.process_time() - c0, total
-
-
-def run_tus(server: ServerProcess, episodes, chunk: int, checksum: bool, tag: str) -> tuple[float, float, float, int]:
-    """Our uploader's tus client (uploader/tus.py), as `dexwild upload` sends: manifest, MCAP, then the
-    server's word that the episode is stored (verified). (wall s, server CPU s, client CPU s, bytes)."""
-    from uploader.tus import Source, TusClient
-
-    cpu0, t0, c0 = server.cpu_s(), time.perf_counter(), time.process_time()
-    total = 0
-    client = TusClient(f"http://127.0.0.1:{server.port}", TOKEN, chunk_bytes=chunk, chunk_checksum=checksum)
-    for mcap, manifest, sha in episodes:
-        episode_id = f"{mcap.stem}-{tag}"
-        m_copy = _renamed_manifest(manifest, episode_id)
-        for role, path, digest in (("manifest", m_copy, sha_of(m_copy)), ("mcap", _linked(mcap, episode_id), sha)):
-            with Source(path) as source:
-                length = source.size()
-                meta = {"episode_id": episode_id, "role": role, "sha256": digest, "filename": path.name,
-                        "collector": "bench", "location": "loopback", "task": "upload"}
-                client.upload(client.create(length, meta).url, source, length)
-            total += length
-        assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id
-    client.close()
-    return time.perf_counter() - t0, server.cpu_s() - cpu0, time.process_time() - c0, total
+    base = f"http://127.0.0.1:{server.port}"
+    clients = {True: TusClient(base, TOKEN, chunk_bytes=chunk, chunk_checksum=True),
+               False: TusClient(base, TOKEN, chunk_bytes=chunk, chunk_checksum=False)}
+    sends = {PUT: lambda ep: put_episode(server, conn, ep, f"r{k}"),
+             CHECKSUM: lambda ep: tus_episode(clients[True], ep, f"ck{k}"),
+             DEFAULT: lambda ep: tus_episode(clients[False], ep, f"r{k}")}
+    try:
+        for ep in episodes:
+            for name in rng.sample(list(sends), len(sends)):
+                timed(server, tallies[name], lambda: sends[name](ep))
+    finally:
+        conn.close()
+        for c in clients.values():
+            c.close()
 
 
 def _linked(mcap: Path, episode_id: str) -> Path:
@@ -283,6 +340,21 @@ def last_byte_to_stored(server: ServerProcess, big, chunk: int, restart: bool) -
     return wait
 
 
+def report(rounds: list[dict[str, Tally]]) -> None:
+    """Medians over the rounds; each round's ratio to PUT comes from the same episodes' times."""
+    def med(name: str, f) -> float:
+        return float(np.median([f(r[name]) for r in rounds]))
+
+    ratios = {name: [r[name].rate() / r[PUT].rate() for r in rounds] for name in (PUT, CHECKSUM, DEFAULT)}
+    print(f"{'variant':26s} {'MB/s':>6s} {'x PUT':>6s} {'server CPU-s/GB':>16s} {'(kernel)':>9s} {'client CPU-s/GB':>16s}"
+          f"   (median of {len(rounds)} rounds)")
+    for name in (PUT, CHECKSUM, DEFAULT):
+        print(f"{name:26s} {med(name, Tally.rate):6.0f} {float(np.median(ratios[name])):6.2f} "
+              f"{med(name, lambda t: t.per_gb(t.server_user + t.server_kernel)):16.2f} "
+              f"{med(name, lambda t: t.per_gb(t.server_kernel)):9.2f} {med(name, lambda t: t.per_gb(t.client)):16.2f}")
+    print(f"{DEFAULT} per round: " + " ".join(f"{x:.2f}" for x in ratios[DEFAULT]) + " x PUT")
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--episodes", type=int, default=20)
@@ -291,7 +363,7 @@ def main() -> None:
     p.add_argument("--chunk-mb", type=float, default=UploadConfig.chunk_mib * 2**20 / MB,
                    help="PATCH size; default: the uploader's (chunk_mib)")
     p.add_argument("--http", default="httptools", choices=["h11", "httptools"])
-    p.add_argument("--repeat", type=int, default=3, help="runs of each variant, in turn (the median is printed)")
+    p.add_argument("--repeat", type=int, default=3, help="rounds over the episodes (the median is printed)")
     p.add_argument("--dir", default=tempfile.gettempdir())
     p.add_argument("--serve", nargs=3, help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -312,27 +384,18 @@ def main() -> None:
               f"{os.cpu_count()} cores")
         server = ServerProcess(root / "store", args.http).start()
         try:
-            variants = {"PUT (baseline)": lambda k: run_put(server, episodes),
-                        "tus, chunk_checksum: true": lambda k: run_tus(server, episodes, chunk, True, f"ck{k}"),
-                        "tus (default)": lambda k: run_tus(server, episodes, chunk, False, f"nock{k}")}
-            results: dict[str, list[tuple[float, float, float]]] = {name: [] for name in variants}
-            for k in range(args.repeat):  # in turn, so that a busy moment of the machine hits all alike
-                for name, run in variants.items():
-                    os.sync()  # the previous variant's dirty pages must not be written back on this one's time
-                    wall, cpu, client_cpu, total = run(k)
-                    results[name].append((total / wall / MB, cpu / (total / 1e9), client_cpu / (total / 1e9)))
-                    # Each variant starts from the same disk: the PUT rewrites its same 40 files, so the
-                    # stored episodes go too (left to pile up, they slowed the next GB by a third here).
-                    shutil.rmtree(root / "store" / "raw", ignore_errors=True)
-                    for f in (root / "store" / "put").iterdir():
-                        f.unlink()
-            rates = {name: float(np.median([r[0] for r in rows])) for name, rows in results.items()}
-            base = rates["PUT (baseline)"]
-            print(f"{'variant':26s} {'MB/s':>8s} {'x PUT':>6s} {'server CPU-s/GB':>16s} {'client CPU-s/GB':>16s}"
-                  f"   (median of {args.repeat}; per run: " + " ".join(f"{r[0] / base:.2f}" for r in results["tus (default)"]) + " x PUT)")
-            for name, rows in results.items():
-                cpu_gb, client_gb = (float(np.median([r[i] for r in rows])) for i in (1, 2))
-                print(f"{name:26s} {rates[name]:8.0f} {rates[name] / base:6.2f} {cpu_gb:16.2f} {client_gb:16.2f}")
+            rounds: list[dict[str, Tally]] = []
+            for k in range(args.repeat):
+                os.sync()  # what earlier work left dirty is not written back on this round's time
+                tallies = {name: Tally() for name in (PUT, CHECKSUM, DEFAULT)}
+                run_round(server, episodes, chunk, k, tallies)
+                rounds.append(tallies)
+                # Each round starts from the same disk (stored gigabytes left to pile up slowed later
+                # writes by a third here).
+                shutil.rmtree(root / "store" / "raw", ignore_errors=True)
+                for f in (root / "store" / "put").iterdir():
+                    f.unlink()
+            report(rounds)
             plain = last_byte_to_stored(server, big, chunk, restart=False)
             print(f"{args.big_mb:g} MB episode, last byte sent -> 'stored' answer: {plain * 1000:.0f} ms")
             after = last_byte_to_stored(server, big, chunk, restart=True)

@@ -34,6 +34,7 @@ def test_several_episodes_uploaded_verified_byte_identical(tmp_path, server, pro
     assert s.bytes_done == s.bytes_total > 4_500_000
     assert stored_files(server.store) == {eid: sha_of(root, eid) for eid in ids}
     assert proxy.created() == [(eid, r) for eid in ids for r in ("manifest", "mcap")]  # in order, manifest first
+    assert b"HEAD /files/" not in proxy.seen  # an upload created just now holds nothing: no HEAD before its PATCH
     assert all((root / SESSION / f"{eid}.mcap").exists() for eid in ids)  # disk not short: kept
     sent = proxy.sent
     run(Uploader(root, config(tmp_path, proxy.url)))  # again: nothing is sent twice

@@ -383,14 +383,15 @@ class Uploader:
                 self._samples.append((time.monotonic(), before + position))
 
         for _ in range(3):
-            if url is None or not self._client.owns(url):  # a changed server_url: old URLs are not its
+            new = url is None or not self._client.owns(url)  # a changed server_url: old URLs are not its
+            if new:
                 created = self._client.create(length, meta)
                 if created.already_stored:
                     return True
                 url = created.url
                 self.queue.update(entry.episode_id, **{url_field: url})  # durable before any byte goes
             try:
-                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent)
+                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent, new=new)
                 return False
             except TusError as e:
                 if e.kind != GONE:

@@ -407,13 +407,14 @@ class TusClient:
 
     def upload(self, url: str, source: Source, length: int, on_progress: Callable[[int], None] | None = None,
                keep_going: Callable[[], bool] | None = None, pause_now: Callable[[], bool] | None = None,
-               on_sent: Callable[[int], None] | None = None) -> None:
+               on_sent: Callable[[int], None] | None = None, new: bool = False) -> None:
         """Send the rest of `source` to the upload at `url`, from the offset the server has.
 
         keep_going() is asked between chunks, pause_now() once a second within one; on_progress gets
         the offsets the server confirms, on_sent (for display) how far a chunk has gone meanwhile.
+        `new`: the upload was created just now, so it holds nothing yet and needs no HEAD.
         Raises TusError (GONE: create a new upload), Interrupted when either says stop."""
-        offset, server_length = self.head(url)
+        offset, server_length = (0, length) if new else self.head(url)
         if server_length is not None and server_length != length:
             raise TusError(f"the upload at the server is {server_length} bytes long, the file {length}", GONE)
         if offset > length:
