@@ -174,7 +174,7 @@ class RecorderUploader:
 def upload_view(s: UploadState, failing: bool = False, batch: set[str] | frozenset[str] = frozenset()) -> UploadView:
     """What the window shows of the uploader's snapshot. `failing`: the latest attempt failed and
     nothing got through since; `batch`: the episodes the progress bar counts."""
-    counts = dict(queued=s.queued, uploading=s.uploading, done=s.done, failed=s.failed)
+    counts = dict(queued=s.queued, uploading=s.uploading, unconfirmed=s.unconfirmed, done=s.done, failed=s.failed)
     in_batch = [e for e in s.episodes if e.episode_id in batch]
     progress = dict(batch_episodes=len(in_batch), batch_done=sum(1 for e in in_batch if e.state in _DONE),
                     bytes_total=sum(e.bytes_total for e in in_batch), bytes_done=sum(e.bytes_done for e in in_batch),
@@ -184,6 +184,8 @@ def upload_view(s: UploadState, failing: bool = False, batch: set[str] | frozens
         phase, error = "failed", s.blocked
     elif pending and (failing or s.retry_in_s > 0):
         phase, error = "failed", s.last_error or next((e.last_error for e in s.episodes if e.last_error), "")
+    elif pending and s.unconfirmed == pending:  # all sent; nobody there can say they were verified
+        phase, error = "unconfirmed", ""
     elif pending and s.paused:
         phase, error = "queued", ""
     elif pending:

@@ -203,14 +203,15 @@ class RecorderInfo:
             raise ValueError(f"not a recorder's info ({type(e).__name__}: {e})") from None
 
 
-UPLOAD_PHASES = ("queued", "uploading", "done", "failed", "elsewhere")
+UPLOAD_PHASES = ("queued", "uploading", "unconfirmed", "done", "failed", "elsewhere")
 
 
 @dataclass(frozen=True)
 class UploadView:
     """The recorder process's uploader as the window shows it (`gui_poll`'s `upload`; app/recorder_upload.py
     makes it). Plain data, so the window needs no uploader/ code. `phase`: queued (waiting its turn or
-    paused while recording), uploading, done (nothing left to send), failed (`error` says why in
+    paused while recording), uploading, unconfirmed (all sent, but to a server that cannot confirm
+    episodes, e.g. tusd: the copies stay), done (nothing left to send), failed (`error` says why in
     plain words; Retry now helps), elsewhere (another uploader on this computer has the data root)."""
 
     phase: str
@@ -218,6 +219,7 @@ class UploadView:
     paused: str = ""  # "" or why no chunk goes out: "recording", "paused"
     queued: int = 0
     uploading: int = 0  # sending, or sent and waiting for the server's verification
+    unconfirmed: int = 0  # of those, sent to a server that cannot confirm episodes
     done: int = 0  # verified by the server
     failed: int = 0  # need Retry now (or a person)
     batch_episodes: int = 0  # episodes of the current batch (those pending since the queue was last empty)

@@ -283,6 +283,8 @@ def test_the_panel_says_each_state_in_plain_words(qtbot):
         (_view("elsewhere", error="not uploading: the data root is in use by uploader pid 12"),
          "Upload: done by another uploader on this computer (not uploading: the data root is in use by uploader pid 12)",
          False, False),
+        (_view("unconfirmed", uploading=2, unconfirmed=2),
+         "Upload: 2 episodes sent, unconfirmed (not a dexwild server); kept on this computer", False, False),
         (_view("done", done=1), "Upload: done, 1 episode uploaded", False, False),
     ]
     for view, text, bar, retry in cases:

@@ -11,6 +11,7 @@ import sys
 
 import pytest
 
+from app.recorder_upload import upload_view
 from tests.conftest import REPO
 from tests.upload_helpers import SESSION, LiveServer, MiB, Proxy, run, sha_of, stored_files, wait_for
 from tests.upload_helpers import recorded_episode as make_episode
@@ -85,6 +86,10 @@ def test_against_a_plain_tus_server_episodes_stay_unconfirmed_and_once_ends(tmp_
     assert stored_files(server.store) == {eid: sha_of(root, eid)}  # it did arrive
     row = UploadQueue(root).get(eid)
     assert row.state == "verifying" and (root / SESSION / f"{eid}.mcap").exists()
+    up = Uploader(root, config(tmp_path, proxy.url))  # as the recorder runs it beside the window
+    run(up)
+    view = upload_view(up.state())  # what the window shows: not a bar stuck at 100%
+    assert (view.phase, view.uploading, view.unconfirmed) == ("unconfirmed", 1, 1), view
 
 
 def test_client_killed_mid_upload_resumes_without_resending_confirmed_bytes(tmp_path, server, proxy):

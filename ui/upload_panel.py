@@ -48,6 +48,8 @@ def upload_text(v: UploadView | None) -> str:
         text = (f"Uploading episode {min(v.batch_done + 1, v.batch_episodes)} of {v.batch_episodes}: "
                 f"{_mb(v.bytes_done)} of {_mb(v.bytes_total)} ({share:.0%})")
         return text + (f", {_rate(v.rate_bps)}" if v.rate_bps > 0 else "")
+    if v.phase == "unconfirmed":
+        return f"Upload: {_episodes(v.unconfirmed)} sent, unconfirmed (not a dexwild server); kept on this computer"
     if v.phase == "queued":
         waiting = v.queued + v.uploading
         why = {"recording": ", paused while recording", "paused": ", paused"}.get(v.paused, "")

@@ -33,7 +33,7 @@ from uploader import local
 from uploader.config import TokenError, UploadConfig, read_token
 from uploader.queue import (DELETE_QUEUED, DELETED_SENT, FAILED, QUEUED, UPLOADING, VERIFIED, VERIFYING, QueueEntry,
                             UploadQueue)
-from uploader.status import EpisodeView, UploadState, snapshot
+from uploader.status import NOT_CONFIRMED, EpisodeView, UploadState, snapshot
 from uploader.tus import AUTH, CHECKSUM, GONE, SERVER, Interrupted, Source, TokenBucket, TusClient, TusError
 
 __all__ = ["EpisodeView", "UploadState", "Uploader", "UploaderBusy"]
@@ -43,10 +43,7 @@ LOCK_FILE = ".uploader.lock"
 TOKEN_REFUSED = "server refused the token"
 
 
-# An episode sent whole to a tus server that has no GET /episodes (tusd): it cannot be confirmed, so
-# it never counts as uploaded and its local copy is never removed.
-NOT_CONFIRMED = "sent; this server cannot confirm episodes (not a dexwild ingest server), so the copy stays here"
-NOT_CONFIRMED_RETRY_S = 600.0
+NOT_CONFIRMED_RETRY_S = 600.0  # asked again this often, in case the server is swapped for ours
 
 
 class UploaderBusy(RuntimeError):

@@ -19,7 +19,11 @@ from uploader.queue import (
     QueueEntry,
 )
 
-__all__ = ["EpisodeView", "UploadState", "snapshot"]
+__all__ = ["NOT_CONFIRMED", "EpisodeView", "UploadState", "snapshot"]
+
+# An episode sent whole to a tus server that has no GET /episodes (tusd): it cannot be confirmed, so
+# it stays `verifying` with this as its last error, and its local copy is kept.
+NOT_CONFIRMED = "sent; this server cannot confirm episodes (not a dexwild ingest server), so the copy stays here"
 
 
 @dataclass(frozen=True)
@@ -43,6 +47,7 @@ class UploadState:
     blocked: str  # "" or what stops every upload ("server refused the token")
     queued: int
     uploading: int  # sending, or sent and waiting for the server's verification
+    unconfirmed: int  # of those, sent whole to a server that cannot confirm episodes (NOT_CONFIRMED)
     done: int  # verified (local copy kept or removed)
     failed: int
     bytes_total: int  # of episodes to send or sent, trashed ones not counted
@@ -73,7 +78,8 @@ def snapshot(root: Path, rows: list[QueueEntry], *, running: bool, paused: str, 
     sent = [v for v in views if v.state != DELETE_QUEUED]
     return UploadState(
         running=running, paused=paused, blocked=blocked, queued=counts[QUEUED],
-        uploading=counts[UPLOADING] + counts[VERIFYING], done=sum(1 for v in views if v.state in (VERIFIED, REMOVED)),
+        uploading=counts[UPLOADING] + counts[VERIFYING],
+        unconfirmed=sum(1 for v in views if v.state == VERIFYING and v.last_error == NOT_CONFIRMED), done=sum(1 for v in views if v.state in (VERIFIED, REMOVED)),
         failed=counts[FAILED], bytes_total=sum(v.bytes_total for v in sent), bytes_done=sum(v.bytes_done for v in sent),
         rate_bps=rate_bps, current=current, last_error=last_error, retry_in_s=retry_in_s,
         episodes=tuple(views), problems=problems)
