@@ -23,8 +23,9 @@ needs_shared = pytest.mark.skipif(
 
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 
-# The upload tests' fixtures (live ingest server, episode, proxy), shared by several modules.
-pytest_plugins = ["tests.upload_fixtures"]
+# Fixtures shared by several modules: the upload tests' (live ingest server, episode, proxy) and the
+# Xvfb window harness's (start_gui).
+pytest_plugins = ["tests.upload_fixtures", "tests.xvfb_gui"]
 
 
 def official_messages(path: Path):

@@ -7,6 +7,8 @@ window titles. What no key does is done as a collector does it, with a click whe
 drawn (found by its fill colour, ui/style.py; the collector list at its place, top left). The window
 is closed as a window manager's close button does it (WM_DELETE_WINDOW; bare Xvfb has no manager).
 
+The harness (the process on Xvfb, the keys, reading the screen) is tests/xvfb_gui.py.
+
 The screenshots of each state are docs/collector/*.png (docs/COLLECTOR.md): written there only
 with DEXWILD_UPDATE_DOCS=1; without it the test still checks that each one shows a drawn window.
 
@@ -17,330 +19,54 @@ is recorded while the cube is out of view: that one the verdict rejects.
 from __future__ import annotations
 
 import os
-import shutil
-import subprocess
-import sys
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Iterator
 
 import cv2
-import numpy as np
 import pytest
 
-from app.config import load_rig_config
 from contract import quality
-from devices.sim import SimWorld
-from recorder.control import ControlError, send_command
-from tests.conftest import CONFIGS, REPO
-from tests.helpers import start_xvfb
+from recorder.control import send_command
+from tests import xvfb_gui as w
+from tests.conftest import REPO
+from tests.xvfb_gui import (CLOSE_TITLE, COLLECTOR_LIST, DEBOUNCE_S, DELETE_TITLE, DOC_IMAGE_BYTES, DOCS, RED_TEXT_PX,
+                            SCREEN, SHOTS, TITLE, VIEW_TITLE, WAIT_S)
 from ui import style
-
-SCREEN = (800, 480)
-DOCS = REPO / "docs" / "collector"
-# The screenshots the tests take, each one shown in docs/COLLECTOR.md as collector/<name>.png.
-SHOTS = ("ready", "recording", "verdict", "delete-question", "deleted", "tracking-view", "close-question", "upload")
-DOC_IMAGE_BYTES = 80_000  # each, so that the page loads on a rig's slow link
-WAIT_S = 30.0  # generous: a loaded 2-core machine; conditions are waited for, never timed
-GOOD_S = 2.3  # each episode's length: past the server's least duration (2.0 s)
-DEBOUNCE_S = 0.35  # between presses of one key: past the rig's 300 ms debounce, a new press
-RED_TEXT_PX = 300  # red text drawn on the screen: the card's verdict (two bold lines) is several times that
-COLLECTOR_LIST = (60, 32)  # where the collector list is drawn: the session row's first box, top left
-# X window names (regular expressions): ui/main_window.py, ui/questions.py, ui/tracking_view.py
-TITLE = "^DexWild recorder: "
-DELETE_TITLE = "^Delete last episode$"
-CLOSE_TITLE = "^Recording$"
-VIEW_TITLE = "^Tracking camera$"
-
-
-def _rig_text() -> str:
-    """The simulated single-hand rig recording into `d`: the cube never behind an occluder, but out
-    of the camera's view now and then for 2-3.5 s (in view for 6 s and more in between); the
-    cameras at 15 Hz and the glove at 60 Hz: less CPU, so that a loaded machine starves no
-    stream into a dropout the verdict would reject (the tracking check samples at 8 Hz anyway)."""
-    text = (CONFIGS / "sim-single.yaml").read_text()
-    for old, new in (("data_root: ../data/sim-single", "data_root: d"), ("seed: 0", "seed: 1"),
-                     ("occlusion_share: 0.08", "occlusion_share: 0.0"),
-                     ("out_of_view_share: 0.03", "out_of_view_share: 0.15"), ("fps: 60", "fps: 15"),
-                     ("fps: 120", "fps: 60")):
-        assert old in text, old
-        text = text.replace(old, new)
-    return text
-
-
-def _first_out_of_view(config: Path, side: str = "right") -> float:
-    """The scene time (s) at which the cube first leaves the tracking camera's view."""
-    world = SimWorld(load_rig_config(config).simulation, [side])
-    t = 0.0
-    while world.in_view(side, t):
-        t += 0.01
-        assert t < 60, "the simulated cube never leaves the view"
-    return t
-
-
-# ---- the screen --------------------------------------------------------------------------------
-
-def _colour(hex_colour: str) -> np.ndarray:
-    """A '#rrggbb' colour as OpenCV's BGR."""
-    h = hex_colour.lstrip("#")
-    return np.array([int(h[4:6], 16), int(h[2:4], 16), int(h[0:2], 16)])
-
-
-def _mask(img: np.ndarray, hex_colour: str, tol: int = 12) -> np.ndarray:
-    return np.all(np.abs(img.astype(int) - _colour(hex_colour)) <= tol, axis=2)
-
-
-def _filled(img: np.ndarray, hex_colour: str, min_area: int = 1500) -> list[tuple[int, int, int, int]]:
-    """Boxes (x, y, w, h) of the areas filled with `hex_colour` (buttons, badges), largest first."""
-    n, _, stats, _ = cv2.connectedComponentsWithStats(_mask(img, hex_colour, 2).astype(np.uint8))
-    boxes = [tuple(int(v) for v in stats[i, :4]) for i in range(1, n) if stats[i, 4] >= min_area]
-    return sorted(boxes, key=lambda b: -b[2] * b[3])
-
-
-def _text_pixels(img: np.ndarray, hex_colour: str) -> int:
-    """How many pixels are drawn as text in `hex_colour`: thin strokes, not filled areas (a filled
-    area survives an opening with a 7x7 square, a glyph's stroke does not)."""
-    mask = _mask(img, hex_colour, 40).astype(np.uint8)
-    solid = cv2.dilate(cv2.morphologyEx(mask, cv2.MORPH_OPEN, np.ones((7, 7), np.uint8)), np.ones((5, 5), np.uint8))
-    return int((mask & (1 - solid)).sum())
-
-
-def _recording(img: np.ndarray) -> bool:
-    """The red REC bar is on the screen."""
-    return bool(_filled(img, style.REC))
-
-
-def _idle(img: np.ndarray) -> bool:
-    """The grey READY bar is on the screen (and no REC bar)."""
-    return bool(_filled(img, style.IDLE)) and not _recording(img)
-
-
-def _colours(img: np.ndarray) -> int:
-    """How many colours the screen shows (a camera picture has thousands, the window alone hundreds)."""
-    return len(np.unique(img.reshape(-1, 3), axis=0))
-
-
-def _centre(box: tuple[int, int, int, int]) -> tuple[int, int]:
-    x, y, w, h = box
-    return x + w // 2, y + h // 2
-
-
-@dataclass
-class Rig:
-    """The gui process on its Xvfb display; `shots`: the screenshots taken, by name."""
-
-    display: str
-    env: dict[str, str]
-    data: Path
-    proc: subprocess.Popen
-    folder: Path
-    shots: dict[str, np.ndarray] = field(default_factory=dict)
-
-    @property
-    def sock(self) -> Path:
-        return self.data / "control.sock"
-
-    def status(self) -> dict:
-        return send_command(self.sock, "status")["status"]
-
-    def seen(self, side: str = "right") -> bool:
-        """Whether the recorder's live check sees the cube on the newest frame it analysed."""
-        return bool(send_command(self.sock, "tracking")["result"]["seen"][side])
-
-    def xdotool(self, *args: str) -> str:
-        return subprocess.run(["xdotool", *args], check=True, env=self.env, capture_output=True, text=True,
-                              timeout=30).stdout
-
-    def windows(self, title: str) -> list[int]:
-        """The visible X windows whose name matches `title`."""
-        out = subprocess.run(["xdotool", "search", "--onlyvisible", "--name", title], env=self.env,
-                             capture_output=True, text=True, timeout=30).stdout
-        return [int(w) for w in out.split()]
-
-    def pedal(self, *keys: str) -> None:
-        """Pedal presses (X key names: Next is Page Down, Prior is Page Up; `sleep 0.35 key` between)."""
-        self.xdotool("key", *keys)
-
-    def click(self, at: tuple[int, int]) -> None:
-        """A tap: the pointer moves there first (and the window sees it arrive), then clicks."""
-        self.xdotool("mousemove", "--sync", str(at[0]), str(at[1]))
-        time.sleep(0.2)  # a click sent with the move was once lost in eight runs: let the window see it first
-        self.xdotool("click", "1")
-
-    def wait(self, predicate: Callable[[], bool], what: str, timeout: float = WAIT_S) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate():
-            assert self.proc.poll() is None, f"the gui ended: {self.proc.stdout.read()}"
-            if time.monotonic() > deadline:
-                self.screen()  # left in the test's folder as screen.png, to see what it showed instead
-                pytest.fail(f"not within {timeout:g} s: {what} (the screen: {self.folder / 'screen.png'})")
-            time.sleep(0.05)
-
-    def screen(self) -> np.ndarray:
-        path = self.folder / "screen.png"
-        subprocess.run(["import", "-window", "root", str(path)], check=True, env=self.env, timeout=30)
-        img = cv2.imread(str(path))
-        assert img is not None and img.shape[:2] == SCREEN[::-1], "import wrote no picture of the screen"
-        return img
-
-    def shot(self, name: str, shows: Callable[[np.ndarray], bool] = lambda img: True,
-             what: str = "") -> np.ndarray:
-        """Photograph the screen once it `shows` what the state must (the window redraws at 10 Hz).
-        `name`: one of SHOTS (kept for the docs), or "check-..." (only checked)."""
-        img: list[np.ndarray] = []
-
-        def taken() -> bool:
-            img[:] = [self.screen()]
-            return shows(img[0])
-
-        assert name in SHOTS or name.startswith("check-"), f"{name}: add it to SHOTS and docs/COLLECTOR.md"
-        self.wait(taken, f"the screen to show {what or name}")
-        self.shots[name] = img[0]
-        cv2.imwrite(str(self.folder / f"{name}.png"), img[0])  # beside the test's files, to look at
-        return img[0]
-
-    def close_window(self, window: int) -> None:
-        """Ask the window to close as a window manager's close button does: a WM_DELETE_WINDOW
-        message (bare Xvfb has no window manager; `xdotool windowclose` would destroy the window)."""
-        from Xlib import X, display, protocol
-
-        d = display.Display(self.display)
-        try:
-            w = d.create_resource_object("window", window)
-            protocols, delete = d.intern_atom("WM_PROTOCOLS"), d.intern_atom("WM_DELETE_WINDOW")
-            w.send_event(protocol.event.ClientMessage(window=w, client_type=protocols,
-                                                      data=(32, [delete, X.CurrentTime, 0, 0, 0])))
-            d.flush()
-        finally:
-            d.close()
-
-
-def _viewable(rig: Rig) -> list[int]:
-    """The X windows on the screen now (a dropdown's list is one of its own)."""
-    from Xlib import X, display
-
-    d = display.Display(rig.display)
-    try:
-        return [w.id for w in d.screen().root.query_tree().children if w.get_attributes().map_state == X.IsViewable]
-    finally:
-        d.close()
-
-
-@pytest.fixture
-def start_gui(tmp_path) -> Iterator[Callable[[str], Rig]]:
-    """Starts `dexwild gui` on the rig of _rig_text() plus `extra` (a config section), on an Xvfb
-    screen of the rig's size; at the end its recorder is told to stop and quit, and the screen ends."""
-    for tool in ("Xvfb", "xdotool", "import", "convert"):
-        assert shutil.which(tool), f"{tool} is required (installed by tools/system-deps.sh)"
-    xvfb, display = start_xvfb(":84", f"{SCREEN[0]}x{SCREEN[1]}x24")
-    env = os.environ | {"DISPLAY": display, "QT_QPA_PLATFORM": "xcb", "PYTHONUNBUFFERED": "1"}
-    started: list[Rig] = []
-
-    def start(extra: str = "") -> Rig:
-        config = tmp_path / "rig.yaml"
-        config.write_text(_rig_text() + extra)
-        proc = subprocess.Popen([sys.executable, "-m", "app", "gui", "--config", str(config)], cwd=REPO, env=env,
-                                stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-        started.append(Rig(display, env, tmp_path / "d", proc, tmp_path))
-        return started[-1]
-
-    try:
-        yield start
-    finally:
-        for r in started:
-            r.proc.kill()
-            r.proc.wait(10)
-            for cmd in ("stop", "quit"):  # the recorder outlives its window: one left recording must end too
-                try:
-                    send_command(r.sock, cmd, 5.0, retry_s=1.0)
-                except ControlError:
-                    pass
-        xvfb.terminate()
-        xvfb.wait(5)
-
-
-def _ready(rig: Rig) -> int:
-    """Wait for the window and every sensor; give the window the keyboard (as the only window on
-    the rig's screen has it); its X window id."""
-    def answers() -> bool:
-        try:
-            return all(d["state"] == "ok" for d in rig.status()["devices"])
-        except ControlError:
-            return False
-
-    rig.wait(answers, "the recorder answering with every sensor OK")
-    rig.wait(lambda: bool(rig.windows(TITLE)), "the window on the screen")
-    (window,) = rig.windows(TITLE)
-    rig.xdotool("windowfocus", "--sync", str(window))
-    return window
-
-
-def _state(rig: Rig, state: str) -> None:
-    rig.wait(lambda: rig.status()["state"] == state, f"the recorder {state}")
-
-
-def _record(rig: Rig, seconds: float = GOOD_S, meanwhile: Callable[[], object] = lambda: None) -> dict:
-    """One episode by the pedal: Page Down, `seconds` of recording (`meanwhile` is called once it
-    records), Page Down; its summary."""
-    before = rig.status()["count_at_location"]
-    rig.pedal("Next")
-    _state(rig, "recording")
-    meanwhile()
-    rig.wait(lambda: rig.status()["elapsed_s"] >= seconds, f"{seconds} s of recording")
-    rig.pedal("Next")
-    rig.wait(lambda: rig.status()["state"] == "idle" and rig.status()["count_at_location"] == before + 1,
-             "the episode stopped and saved")
-    return rig.status()["last_episode"]
-
-
-def _verdict(summary: dict) -> quality.Verdict:
-    return quality.Verdict.from_dict(summary["verdict"])
-
-
-def _save_docs(names: list[str], folder: Path) -> None:
-    """Into docs/collector/ as 8-bit palette PNGs (ImageMagick, which `import` comes with): the
-    camera pictures' noise would make full-colour ones 100 KB and more each."""
-    DOCS.mkdir(exist_ok=True)
-    for name in (n for n in names if n in SHOTS):
-        full = folder / f"{name}.png"
-        subprocess.run(["convert", str(full), "-dither", "None", "-colors", "64", f"png8:{DOCS / full.name}"],
-                       check=True, timeout=60)
 
 
 def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     """Record 3 (one with the cube out of view: red verdict after STOP), delete that one with Page
     Up twice, undo; a bounce; the pedal with a list open; the tracking view; close while recording."""
     rig = start_gui()
-    window = _ready(rig)
-    out_at = _first_out_of_view(rig.folder / "rig.yaml")
-    ready = rig.shot("ready", lambda img: _idle(img) and _filled(img, style.BUTTON) != [], "READY and a button")
+    window = w.ready(rig)
+    out_at = w.first_out_of_view(rig.folder / "rig.yaml")
+    ready = rig.shot("ready", lambda img: w.idle(img) and w.filled(img, style.BUTTON) != [], "READY and a button")
     assert ready.std() > 20, "a drawn window, not an empty screen"
     # The only enabled plain button before any episode: Show tracking camera (Delete/Undo are disabled).
-    (tracking_button,) = _filled(ready, style.BUTTON)
+    (tracking_button,) = w.filled(ready, style.BUTTON)
 
     # Two good episodes while the cube is in view, early in the scene.
     def photograph() -> None:  # a second into the episode: the time on the REC bar runs
         rig.wait(lambda: rig.status()["elapsed_s"] >= 1.0, "a second of recording")
-        rig.shot("recording", _recording, "the red REC bar")
+        rig.shot("recording", w.recording, "the red REC bar")
 
-    good = [_record(rig, meanwhile=photograph)]
+    good = [w.record(rig, meanwhile=photograph)]
     time.sleep(DEBOUNCE_S)  # a new press, not a bounce
-    good.append(_record(rig))
+    good.append(w.record(rig))
     for g in good:  # the scene began when the recorder built its devices, a few seconds ago
-        assert _verdict(g).passes, (f"{g}: a machine too loaded to record in real time (a stalled stream), or so "
+        assert w.verdict(g).passes, (f"{g}: a machine too loaded to record in real time (a stalled stream), or so "
                                     f"slow to start that the scene reached {out_at:.1f} s (the cube leaves the view)")
     st = rig.status()
     assert st["passed_at_location"] == 2 and st["count_at_location"] == 2
 
     # The third while the cube is out of view: the window says, in red, that it will be rejected.
     rig.wait(lambda: not rig.seen(), "the cube out of the tracking camera's view", timeout=out_at + WAIT_S)
-    poor = _record(rig)
-    verdict = _verdict(poor)
+    poor = w.record(rig)
+    verdict = w.verdict(poor)
     assert verdict.status == quality.REJECT and verdict.tracked_share["right"] < 0.75, poor
     st = rig.status()
     assert st["passed_at_location"] == 2 and st["count_at_location"] == 3 and st["deletable"] == poor["episode_id"]
-    verdict_shot = rig.shot("verdict", lambda img: _idle(img) and _text_pixels(img, style.LOST) > RED_TEXT_PX,
+    verdict_shot = rig.shot("verdict", lambda img: w.idle(img) and w.text_pixels(img, style.LOST) > RED_TEXT_PX,
                             "READY and the card's red verdict")
 
     # Page Up asks; Page Up again is Yes.
@@ -356,17 +82,17 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     assert st["last_episode"]["episode_id"] == good[1]["episode_id"]
     assert len(list((rig.data / "trash").glob(f"*/{poor['episode_id']}.mcap"))) == 1
     # The card now says which was deleted and shows the one before it, which is kept: no red text.
-    deleted = rig.shot("deleted", lambda img: _idle(img) and _text_pixels(img, style.LOST) < RED_TEXT_PX / 3,
+    deleted = rig.shot("deleted", lambda img: w.idle(img) and w.text_pixels(img, style.LOST) < RED_TEXT_PX / 3,
                        "the card without its red verdict")
 
     # Undo is a button (no pedal key undoes): the plain button that was not enabled before the delete.
-    before = _mask(verdict_shot, style.BUTTON, 2)
-    new = [(x, y, w, h) for x, y, w, h in _filled(deleted, style.BUTTON) if before[y:y + h, x:x + w].mean() < 0.2]
+    before = w.mask(verdict_shot, style.BUTTON, 2)
+    new = [(x, y, w, h) for x, y, w, h in w.filled(deleted, style.BUTTON) if before[y:y + h, x:x + w].mean() < 0.2]
     assert len(new) == 1, f"one button enabled by the delete (Undo delete), found {new}"
-    rig.click(_centre(new[0]))
+    rig.click(w.centre(new[0]))
     rig.wait(lambda: rig.status()["count_at_location"] == 3, "the episode restored")
     assert rig.status()["deletable"] == poor["episode_id"] and rig.status()["passed_at_location"] == 2
-    rig.shot("check-restored", lambda img: _idle(img) and _text_pixels(img, style.LOST) > RED_TEXT_PX,
+    rig.shot("check-restored", lambda img: w.idle(img) and w.text_pixels(img, style.LOST) > RED_TEXT_PX,
              "the red verdict back")
 
     # A bounce: two presses 0.35 s apart (just past the debounce) save a too-short episode that
@@ -376,25 +102,25 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     rig.wait(lambda: rig.status()["count_at_location"] == 4 and rig.status()["state"] == "idle", "the bounce saved")
     st = rig.status()
     assert st["passed_at_location"] == 2
-    assert _verdict(st["last_episode"]).reasons[0].startswith("too short"), st["last_episode"]
+    assert w.verdict(st["last_episode"]).reasons[0].startswith("too short"), st["last_episode"]
 
     # The pedal starts recording with a dropdown open.
-    popups = _viewable(rig)
+    popups = w.viewable(rig)
     rig.click(COLLECTOR_LIST)
-    rig.wait(lambda: len(_viewable(rig)) > len(popups), f"the collector list opened by a click at {COLLECTOR_LIST}")
+    rig.wait(lambda: len(w.viewable(rig)) > len(popups), f"the collector list opened by a click at {COLLECTOR_LIST}")
     time.sleep(DEBOUNCE_S)
     rig.pedal("Next")
-    _state(rig, "recording")
-    rig.wait(lambda: len(_viewable(rig)) == len(popups), "the dropdown closed by the pedal")
+    w.state(rig, "recording")
+    rig.wait(lambda: len(w.viewable(rig)) == len(popups), "the dropdown closed by the pedal")
     assert rig.status()["collector"] == "alice"
 
     # The tracking view (its button found before any episode) over the window, the REC bar in it.
-    rig.click(_centre(tracking_button))
+    rig.click(w.centre(tracking_button))
     rig.wait(lambda: bool(rig.windows(VIEW_TITLE)), "the tracking view")
-    view = rig.shot("tracking-view", lambda img: _recording(img) and _colours(img) > 5000,
+    view = rig.shot("tracking-view", lambda img: w.recording(img) and w.colours(img) > 5000,
                     "the REC bar and the camera's picture in the tracking view")
-    (close,) = _filled(view, style.BUTTON)  # its Close: the only plain button on the screen now
-    rig.click(_centre(close))
+    (close,) = w.filled(view, style.BUTTON)  # its Close: the only plain button on the screen now
+    rig.click(w.centre(close))
     rig.wait(lambda: not rig.windows(VIEW_TITLE), "the tracking view closed")
 
     # Closing the window while recording asks, and the episode goes on meanwhile.
@@ -415,7 +141,7 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     for name, img in rig.shots.items():
         assert img.std() > 20, f"{name}: a drawn window, not an empty screen"
     if os.environ.get("DEXWILD_UPDATE_DOCS") == "1":
-        _save_docs(list(rig.shots), rig.folder)
+        w.save_docs(list(rig.shots), rig.folder)
 
 
 def test_the_upload_line_follows_an_episode_to_the_server(start_gui, tmp_path):
@@ -432,7 +158,7 @@ def test_the_upload_line_follows_an_episode_to_the_server(start_gui, tmp_path):
         # 8 Mbit/s: the episode (a few MB) takes seconds; a long scan interval: the stop makes it look.
         rig = start_gui(f"\nupload:\n  server_url: {server.url}\n  token_file: {token}\n  chunk_mib: 1\n"
                         "  bandwidth_limit_mbps: 8\n  scan_interval_s: 600\n  poll_interval_s: 0.1\n  min_free_gib: 0\n")
-        _ready(rig)
+        w.ready(rig)
 
         def upload() -> dict:
             view = send_command(rig.sock, "gui_poll")["upload"]  # no question is open: no pedal action waits
@@ -440,7 +166,7 @@ def test_the_upload_line_follows_an_episode_to_the_server(start_gui, tmp_path):
             return view
 
         rig.wait(lambda: upload()["phase"] == "done", "the uploader idle, nothing to send")
-        episode = _record(rig)["episode_id"]
+        episode = w.record(rig)["episode_id"]
 
         def under_way(v: dict) -> bool:  # a quarter sent at least: a line with figures to read
             return v["phase"] == "uploading" and v["bytes_done"] >= 0.25 * v["bytes_total"] > 0
@@ -454,7 +180,7 @@ def test_the_upload_line_follows_an_episode_to_the_server(start_gui, tmp_path):
         assert rig.proc.wait(WAIT_S) == 0
     assert rig.shots["upload"].std() > 20, "a drawn window, not an empty screen"
     if os.environ.get("DEXWILD_UPDATE_DOCS") == "1":
-        _save_docs(list(rig.shots), rig.folder)
+        w.save_docs(list(rig.shots), rig.folder)
 
 
 def test_the_collector_page_shows_every_screenshot_and_each_is_small():
