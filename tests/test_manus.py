@@ -1,9 +1,8 @@
-"""The Manus glove adapter: the bridge's wire format, and the adapter on real ZMQ sockets on loopback.
+"""The Manus glove adapter on real ZMQ sockets on loopback (the wire format alone: tests/test_manus_wire.py).
 
-The bridge's messages are built from the simulated hand (devices.sim.hand_model) put into the
-bridge's layout (its frame, node order and a hand root away from the origin) and printed as its
-SDK client prints them (6 decimals), so every test checks the round trip: the skeleton the adapter
-publishes equals the simulated one to the printing's precision. Sockets need a live clock; nothing
+The bridge's messages are built from the simulated hand as its SDK client prints them
+(tests/manus_helpers.py), so every test checks the round trip: the skeleton the adapter publishes
+equals the simulated one to the printing's precision. Sockets need a live clock; nothing
 here asserts how long anything took (waits have generous limits only so that a failure ends).
 """
 from __future__ import annotations
@@ -26,47 +25,15 @@ from contract.skeleton import NUM_NODES
 from devices.base import DeviceError
 from devices.clock import Clock
 from devices.config import GloveConfig
-from devices.manus import Hubs, ManusGlove
-from devices.manus_wire import (
-    BadMessage,
-    ManusMapping,
-    bone_axis_agreement,
-    check_address,
-    format_message,
-    from_wrist,
-    parse_axes,
-    parse_message,
-    to_wrist,
-)
+from devices.manus import ManusGlove
 from devices.registry import DeviceContext, MissingDriver, make_device
 from devices.runner import DeviceRunner
 from devices.sim.hand_model import hand_skeleton
 from recorder.timed import wait_until_ready
 from tests.conftest import official_messages, official_summary
+from tests.manus_helpers import ATOL, HUBS, assert_simulated, glove, message, with_field
 
-ROOT_AWAY = (0.31, -0.12, 1.05)  # where a bridge might put the hand root; ours is the origin
-ATOL = 2e-6  # 6 printed decimals, twice (a node and the root it is taken from)
 WAIT_S = 15.0  # a limit for waits that should end at once: only so that a failure ends
-
-
-def wire(side: str, g: float, kind: str = "power", mapping: ManusMapping = ManusMapping(),
-         root=ROOT_AWAY, rotation=(0.0, 0.0, 0.0, 1.0)) -> tuple[np.ndarray, np.ndarray]:
-    pos, quat = hand_skeleton(g, side, kind)
-    return from_wrist(pos, quat, mapping, root, rotation)
-
-
-def message(*gloves: tuple[str, str, float]) -> bytes:
-    """A skeleton message for (serial, side, grasp level) gloves."""
-    return format_message([(serial, *wire(side, g)) for serial, side, g in gloves])
-
-
-def assert_simulated(positions: np.ndarray, orientations: np.ndarray, side: str, g: float, kind: str = "power") -> None:
-    pos, quat = hand_skeleton(g, side, kind)
-    assert positions.shape == (NUM_NODES, 3) and orientations.shape == (NUM_NODES, 4)
-    assert np.all(positions[0] == 0.0), "node 0 is the wrist frame's origin"
-    np.testing.assert_allclose(positions, pos, atol=ATOL)
-    sign = np.sign((orientations * quat).sum(axis=1, keepdims=True))  # q and -q are one rotation
-    np.testing.assert_allclose(orientations * sign, quat, atol=ATOL)
 
 
 def assert_reading(reading, side: str, g: float) -> None:
@@ -163,15 +130,6 @@ def until(predicate, what: str) -> None:
         time.sleep(0.01)
 
 
-HUBS = Hubs()  # the test rig's bridge connections: gloves on one address share its socket
-
-
-def glove(address: str, serial: str | None = "45a7fc8f", side: str = "right", name: str | None = None,
-          silence_s: float = 1.0, mapping: ManusMapping | None = None) -> ManusGlove:
-    cfg = GloveConfig(name=name or f"{side}_glove", side=side, driver="manus", address=address, serial=serial)
-    return ManusGlove(cfg, Clock(), mapping, silence_s=silence_s, hubs=HUBS)
-
-
 def free_address() -> str:
     """A loopback address nobody listens on."""
     s = zmq.Context.instance().socket(zmq.PUSH)
@@ -179,119 +137,6 @@ def free_address() -> str:
     s.close(linger=0)
     return f"tcp://127.0.0.1:{port}"
 
-
-# ---- the wire format (pure functions) -----------------------------------------------------
-
-@pytest.mark.parametrize("side", ["right", "left"])
-@pytest.mark.parametrize("kind", ["power", "pinch_index", "pinch_middle"])
-def test_a_printed_simulated_skeleton_parses_back_to_itself(side, kind):
-    for g in (0.0, 0.37, 0.8, 1.0):
-        raw = format_message([("45a7fc8f", *wire(side, g, kind))])
-        assert len(raw.decode().split(",")) == 176
-        msg = parse_message(raw)
-        assert [x.serial for x in msg.gloves] == ["45a7fc8f"] and not msg.rejected
-        assert_simulated(*to_wrist(msg.gloves[0], ManusMapping()), side, g, kind)
-
-
-def test_other_mappings_round_trip_and_the_default_maps_the_bridge_axes_onto_ours():
-    r = np.array([0.2, -0.3, 0.1, 0.9]) / np.linalg.norm([0.2, -0.3, 0.1, 0.9])
-    for mapping in (ManusMapping(nodes="thumb_first"), ManusMapping(root="hand", axes="-y,x,-z"),
-                    ManusMapping(axes="x,y,z", nodes="thumb_first", root="hand")):
-        raw = format_message([("a1", *wire("left", 0.6, "pinch_index", mapping, rotation=r))])
-        assert_simulated(*to_wrist(parse_message(raw).gloves[0], mapping), "left", 0.6, "pinch_index")
-    # The default: the bridge's +z (forward) is our +x (toward the fingers), its -x our +y, its +y our +z.
-    assert parse_axes("z,-x,y") @ np.array([0.0, 0.0, 1.0]) == pytest.approx([1.0, 0.0, 0.0])
-    assert parse_axes("z,-x,y") @ np.array([-1.0, 0.0, 0.0]) == pytest.approx([0.0, 1.0, 0.0])
-    thumb_first = ManusMapping(nodes="thumb_first")
-    wp, _ = wire("right", 0.5, mapping=thumb_first, root=(0, 0, 0))
-    assert np.allclose(wp[4], parse_axes("z,-x,y").T @ hand_skeleton(0.5, "right")[0][24])  # the thumb tip
-    for bad in ("x,y", "x,x,y", "x,y,w", "2x,y,z"):
-        with pytest.raises(ValueError, match="signed permutation"):
-            parse_axes(bad)
-    with pytest.raises(ValueError, match="node order"):
-        ManusMapping(nodes="windows")
-    with pytest.raises(ValueError, match="root"):
-        ManusMapping(root="world")
-
-
-def test_two_gloves_and_joint_angles_are_recognised():
-    msg = parse_message(message(("6BB82CE1", "right", 0.2), ("b8852964", "left", 0.9)))
-    assert [g.serial for g in msg.gloves] == ["6BB82CE1", "b8852964"]
-    assert_simulated(*to_wrist(msg.gloves[1], ManusMapping()), "left", 0.9)
-    angles = np.arange(40, dtype=float)
-    msg = parse_message(",".join(f"{v:.6f}" for v in angles).encode())
-    assert not msg.gloves and np.array_equal(msg.joint_angles.left, angles[:20])
-    assert np.array_equal(msg.joint_angles.right, angles[20:])
-
-
-def _good_fields() -> list[str]:
-    return message(("45a7fc8f", "right", 0.5)).decode().split(",")
-
-
-def _with(index: int, value: str) -> bytes:
-    fields = _good_fields()
-    fields[index] = value
-    return ",".join(fields).encode()
-
-
-@pytest.mark.parametrize("raw, kind", [
-    (b"\xff\xfe garbage", "not_utf8"),
-    (b"", "field_count"),
-    (b"hello world", "field_count"),
-    (",".join(_good_fields()[:175]).encode(), "field_count"),
-    (",".join(_good_fields() + ["0.0"]).encode(), "field_count"),
-    (",".join(_good_fields() * 2 + ["x"]).encode(), "field_count"),
-    (",".join(_good_fields() * 3).encode(), "field_count"),
-    (_with(0, "not a serial!"), "bad_serial"),
-    (_with(0, ""), "bad_serial"),
-    (_with(0, "x" * 65), "bad_serial"),
-    (b"1" * 70000, "too_long"),
-    (",".join(["1.0"] * 39 + ["abc"]).encode(), "not_a_number"),
-    (",".join(["1.0"] * 39 + ["nan"]).encode(), "non_finite"),
-])
-def test_unusable_messages_are_refused_with_their_reason(raw, kind):
-    with pytest.raises(BadMessage) as info:
-        parse_message(raw)
-    assert info.value.kind == kind
-
-
-@pytest.mark.parametrize("index, value, kind", [
-    (5, "nan", "non_finite"), (1, "inf", "non_finite"), (9, "-inf", "non_finite"), (1, "1e999", "non_finite"),
-    (6, "-1E999", "non_finite"), (20, "0x12", "not_a_number"), (30, "1.5e-3", None),
-    (20, "", "not_a_number"), (4, "0.0", "bad_quaternion"), (7 * 10 + 1, "3.5", "implausible"),
-])
-def test_a_bad_glove_block_is_refused_alone(index, value, kind):
-    fields = _good_fields()
-    for i in range(4, 8):  # make node 0's quaternion all-zero when the case needs a bad one
-        fields[i] = "0.0" if kind == "bad_quaternion" else fields[i]
-    fields[index] = value
-    other = message(("b8852964", "left", 0.3)).decode()
-    msg = parse_message((",".join(fields) + "," + other).encode())
-    if kind is None:  # a valid number in exponent notation: both gloves kept
-        assert [g.serial for g in msg.gloves] == ["45a7fc8f", "b8852964"] and not msg.rejected
-        return
-    assert [g.serial for g in msg.gloves] == ["b8852964"]
-    assert [(e.kind, e.serial) for e in msg.rejected] == [(kind, "45a7fc8f")]
-
-
-def test_bone_axes_of_the_simulated_hand_agree_with_the_contract_and_a_wrong_convention_shows():
-    pos, quat = hand_skeleton(0.6, "right")
-    assert bone_axis_agreement(pos, quat) > 0.999
-    turned = np.array([0.0, 0.0, np.sin(np.pi / 4), np.cos(np.pi / 4)])  # each bone's x axis turned onto its y
-    from devices.manus_wire import _qmul
-    assert abs(bone_axis_agreement(pos, _qmul(quat, np.broadcast_to(turned, quat.shape)))) < 0.2
-
-
-def test_addresses_and_serials_are_checked_where_they_enter():
-    assert check_address("tcp://localhost:8000") == "tcp://localhost:8000"
-    for bad in ("localhost:8000", "tcp://host", "tcp://host:0", "tcp://host:70000", "udp://x:1", "tcp://a b:1"):
-        with pytest.raises(ValueError, match="tcp://host:port"):
-            check_address(bad)
-    with pytest.raises(ValueError, match="serial"):
-        glove("tcp://127.0.0.1:9", serial="12 34")
-
-
-# ---- the adapter on real sockets --------------------------------------------------------
 
 def test_one_glove_publishes_every_message_as_our_skeleton():
     pub = Publisher()
@@ -364,10 +209,10 @@ def test_bad_input_is_counted_reported_once_and_the_stream_goes_on(caplog):
     pub = Publisher()
     right = glove(pub.address)
     right.open()
-    nan_block = _with(9, "nan")
+    nan_block = with_field(9, "nan")
     angles = ",".join(["10.0"] * 40).encode()
     junk = [b"\xff\xfe\x00", b"hello", b",".join([b"1.0"] * 175), nan_block, message(("deadbeef", "left", 0.5)),
-            angles, b"", _with(0, "bad serial")]
+            angles, b"", with_field(0, "bad serial")]
     try:
         levels = np.linspace(0.1, 0.9, 12)
         for round_, g in enumerate(levels):
@@ -394,7 +239,7 @@ def test_bad_input_is_counted_reported_once_and_the_stream_goes_on(caplog):
     (lambda k: message(("deadbeef", "right", 0.5)), "sends glove deadbeef (check `serial` in the rig config)"),
     (lambda k: ",".join(["12.5"] * 40).encode(), "sends joint angles (40 values, Manus ergonomics)"),
     (lambda k: b"\x80garbage", "no usable message from the bridge"),
-    (lambda k: _with(3, "nan"), "every skeleton of glove 45a7fc8f refused"),
+    (lambda k: with_field(3, "nan"), "every skeleton of glove 45a7fc8f refused"),
 ])
 def test_a_persistent_problem_raises_device_error_with_its_reason(problem, reason):
     pub = Publisher() if problem is not None else None
