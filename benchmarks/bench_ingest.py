@@ -287,9 +287,13 @@ def run_round(server: ServerProcess, episodes, chunk: int, k: int, tallies: dict
     sends = {PUT: lambda ep: put_episode(server, conn, ep, f"r{k}"),
              CHECKSUM: lambda ep: tus_episode(clients[True], ep, f"ck{k}"),
              DEFAULT: lambda ep: tus_episode(clients[False], ep, f"r{k}")}
+    # Each turn opens its own connection: the others' turns take longer than uvicorn keeps an idle
+    # one open (5 s) when episodes are large.
+    closers = {PUT: conn.close, CHECKSUM: clients[True].close, DEFAULT: clients[False].close}
     try:
         for ep in episodes:
             for name in rng.sample(list(sends), len(sends)):
+                closers[name]()
                 timed(server, tallies[name], lambda: sends[name](ep))
     finally:
         conn.close()
