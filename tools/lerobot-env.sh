@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # An isolated LeRobot for checking our LeRobot exports (tests/test_export_lerobot.py), beside the
-# project's venv, never inside it: lerobot 0.4.4 (the newest the registry has) pins torch<2.11 and
+# project's venv, never inside it: lerobot 0.4.4 (the newest for Python 3.11; 0.5 and later need
+# 3.12 and use its syntax, though 0.6.1 reads the same dataset format, v3.0) pins torch<2.11 and
 # torchvision<0.26, and the project pins torch 2.14.1 / torchvision 0.29.1. So lerobot and the few
 # packages its dataset loading imports go, without their dependencies, into one folder that a check
 # puts first on PYTHONPATH, and the project venv's own torch runs them. No second torch is fetched;
