@@ -256,7 +256,7 @@ def put_episode(server: ServerProcess, conn: http.client.HTTPConnection, episode
 def tus_episode(client, episode, tag: str) -> int:
     """Our uploader's tus client (uploader/tus.py), as `dexwild upload` sends an episode: manifest,
     MCAP, then the server's word that it is stored (verified)."""
-    from uploader.tus import Source
+    from uploader.source import Source
 
     mcap, manifest, sha = episode
     episode_id = f"{mcap.stem}-{tag}"

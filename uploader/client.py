@@ -34,7 +34,9 @@ from uploader.config import TokenError, UploadConfig, read_token
 from uploader.queue import (DELETE_QUEUED, DELETED_SENT, FAILED, QUEUED, UPLOADING, VERIFIED, VERIFYING, QueueEntry,
                             UploadQueue)
 from uploader.status import NOT_CONFIRMED, EpisodeView, UploadState, snapshot
-from uploader.tus import AUTH, CHECKSUM, GONE, SERVER, Interrupted, Source, TokenBucket, TusClient, TusError
+from uploader.errors import AUTH, CHECKSUM, GONE, SERVER, Interrupted, TusError
+from uploader.source import Source, TokenBucket
+from uploader.tus import TusClient
 
 __all__ = ["EpisodeView", "UploadState", "Uploader", "UploaderBusy"]
 

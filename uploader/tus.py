@@ -20,115 +20,36 @@ import base64
 import hashlib
 import http.client
 import json
-import os
 import select
 import socket
 import ssl
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import quote, urljoin, urlsplit
 
-__all__ = ["Created", "Interrupted", "Source", "TokenBucket", "TusClient", "TusError", "encode_metadata"]
+from uploader.errors import (
+    AUTH,
+    CHECKSUM,
+    CONFLICT,
+    DISK_FULL,
+    GONE,
+    NETWORK,
+    REFUSED,
+    SERVER,
+    Interrupted,
+    TusError,
+)
+from uploader.source import Source, TokenBucket
+
+__all__ = ["Created", "TusClient", "encode_metadata"]
 
 TUS_VERSION = "1.0.0"
-PIECE = 256 * 1024  # what is read from the file and handed to the socket at once
 MAX_REPLY = 1 << 20  # a reply body bigger than this is not one of ours (episode JSON is < 1 KB)
 SENT_REPORT_S = 0.25  # how often on_sent() hears how far a chunk has gone
 PAUSE_CHECK_S = 1.0  # how often pause_now() is asked while a chunk goes out (a data-root scan)
 MAX_CHECKSUM_RETRIES = 5  # the same chunk refused this often in a row: the file changes under us
-
-# TusError kinds. transient: wait (backoff) and try again; the others need something to change.
-NETWORK, SERVER, DISK_FULL = "network", "server", "disk_full"  # transient
-AUTH = "auth"  # the token: blocks every upload until the token file changes
-GONE = "gone"  # the upload URL is unknown to the server (expired, server storage wiped): create anew
-CONFLICT = "conflict"  # the server holds another file under this episode id
-REFUSED = "refused"  # 400/413/other 4xx, a protocol violation: this file cannot go as it is
-CHECKSUM = "checksum"
-TRANSIENT = frozenset({NETWORK, SERVER, DISK_FULL})
-
-
-class TusError(Exception):
-    """A request did not succeed; str() is one line in plain words ("no network", "server refused the token")."""
-
-    def __init__(self, message: str, kind: str, status: int | None = None, retry_after_s: float | None = None) -> None:
-        super().__init__(message)
-        self.kind = kind
-        self.status = status
-        self.retry_after_s = retry_after_s
-
-    @property
-    def transient(self) -> bool:
-        return self.kind in TRANSIENT
-
-
-class Interrupted(Exception):
-    """keep_going() said stop (pause, shutdown) between two chunks, or pause_now() within one; the
-    offset is where the server has it (a cut chunk without checksum: the bytes it received)."""
-
-
-class TokenBucket:
-    """At most `rate` bytes per second on average, bursts of at most `burst` bytes. Thread-safe."""
-
-    def __init__(self, rate: float, burst: float | None = None) -> None:
-        if not rate > 0:
-            raise ValueError(f"rate must be > 0 bytes/s, got {rate}")
-        self.rate = float(rate)
-        self.burst = float(burst if burst is not None else max(PIECE, rate / 4))  # 1/4 s of sending
-        self._tokens = self.burst
-        self._t = time.monotonic()
-        self._lock = threading.Lock()
-
-    def take(self, n: int) -> None:
-        """Block until `n` bytes may go (a piece larger than the burst waits for its whole size)."""
-        with self._lock:
-            now = time.monotonic()
-            self._tokens = min(self.burst, self._tokens + (now - self._t) * self.rate)
-            self._t = now
-            self._tokens -= n
-            wait = -self._tokens / self.rate if self._tokens < 0 else 0.0
-        if wait > 0:
-            time.sleep(wait)
-
-
-class Source:
-    """The bytes of one upload: a file read piecewise by position (never whole), or a small bytes object
-    (a manifest, read once so that what is hashed is what is sent)."""
-
-    def __init__(self, path: Path | None = None, data: bytes | None = None) -> None:
-        if (path is None) == (data is None):
-            raise ValueError("give a path or data")
-        self.path, self.data = path, data
-        self._fd: int | None = None
-
-    def __enter__(self) -> Source:
-        if self.path is not None:
-            self._fd = os.open(self.path, os.O_RDONLY | os.O_CLOEXEC)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-
-    def size(self) -> int:
-        return len(self.data) if self.data is not None else os.fstat(self._fd).st_size
-
-    def pieces(self, offset: int, n: int):
-        """The bytes [offset, offset + n) in pieces of at most PIECE bytes."""
-        end = offset + n
-        while offset < end:
-            k = min(PIECE, end - offset)
-            if self.data is not None:
-                piece = self.data[offset:offset + k]
-            else:
-                piece = os.pread(self._fd, k, offset)
-            if len(piece) != k:
-                raise TusError(f"{self.path}: the file got shorter while being sent", REFUSED)
-            yield piece
-            offset += k
 
 
 @dataclass(frozen=True)
