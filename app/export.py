@@ -10,25 +10,7 @@ import json
 import sys
 from pathlib import Path
 
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
-
-
-def _crf(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if not 0 <= value <= 63:
-        raise argparse.ArgumentTypeError(f"must be 0..63, got {text}")
-    return value
+from app.argtypes import whole
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -39,11 +21,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     lr.add_argument("--dataset", required=True, help="a training dataset (.zarr) that `dexwild process` wrote")
     lr.add_argument("--out", required=True, help="the LeRobot dataset folder to create (must not exist or be empty)")
     lr.add_argument("--repo-id", help="the dataset's name on the LeRobot side (default: dexwild/<dataset name>)")
-    lr.add_argument("--fps", type=_positive, metavar="N",
+    lr.add_argument("--fps", type=whole(1), metavar="N",
                     help="frames per second; default and only accepted value: the dataset's policy_hz")
     lr.add_argument("--vcodec", choices=sorted(CODECS), default="libsvtav1",
                     help="video codec of the palm cameras (default libsvtav1, LeRobot's own)")
-    lr.add_argument("--crf", type=_crf, default=30, help="video quality, lower is better (default 30, LeRobot's)")
+    lr.add_argument("--crf", type=whole(0, 63), default=30, help="video quality, lower is better (default 30, LeRobot's)")
 
 
 def main(args: argparse.Namespace) -> int:

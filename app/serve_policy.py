@@ -12,44 +12,11 @@ import argparse
 import signal
 import sys
 import threading
-from collections.abc import Callable
 from pathlib import Path
 
+from app.argtypes import number, whole
+
 DEFAULT_SOCKET = "dexwild-policy.sock"
-
-
-def _count(lo: int) -> Callable[[str], int]:
-    def parse(text: str) -> int:
-        try:
-            value = int(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-        if not lo <= value <= 1024:
-            raise argparse.ArgumentTypeError(f"must be between {lo} and 1024, got {text}")
-        return value
-    return parse
-
-
-def _number(lo: float, hi: float) -> Callable[[str], float]:
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-        if not lo <= value <= hi:
-            raise argparse.ArgumentTypeError(f"must be between {lo:g} and {hi:g}, got {text}")
-        return value
-    return parse
-
-
-def _port(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a port number: {text!r}") from None
-    if not 0 <= value <= 65535:
-        raise argparse.ArgumentTypeError(f"must be between 0 and 65535, got {text}")
-    return value
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -57,17 +24,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a checkpoint of `dexwild train` (step-*.pt), or a training out folder (its latest)")
     where = p.add_mutually_exclusive_group()
     where.add_argument("--socket", help=f"Unix socket path to listen on (default {DEFAULT_SOCKET})")
-    where.add_argument("--port", type=_port, help="TCP port on 127.0.0.1 instead of a Unix socket (0: any free one)")
-    p.add_argument("--ensemble", type=_count(0), default=0, metavar="K",
+    where.add_argument("--port", type=whole(0, 65535, "port number"),
+                       help="TCP port on 127.0.0.1 instead of a Unix socket (0: any free one)")
+    p.add_argument("--ensemble", type=whole(0, 1024), default=0, metavar="K",
                    help="temporal ensembling over the newest K chunks of each connection (default 0: off)")
-    p.add_argument("--ensemble-coefficient", type=_number(0, 100), default=0.01, metavar="M",
+    p.add_argument("--ensemble-coefficient", type=number(0, 100), default=0.01, metavar="M",
                    help="ensembling weights exp(-M i), i = 0 the oldest prediction (default 0.01, ACT's)")
-    p.add_argument("--hz", type=_number(1, 1000), default=None, help="the policy rate: chunk steps are 1/hz apart "
+    p.add_argument("--hz", type=number(1, 1000), default=None, help="the policy rate: chunk steps are 1/hz apart "
                    "(default: the training datasets' policy_hz, which the checkpoint carries; 30)")
     p.add_argument("--device", default="cpu", help="cpu, cuda, cuda:N or auto (default cpu)")
     p.add_argument("--no-ema", action="store_true", help="serve the trained weights, not their EMA")
-    p.add_argument("--threads", type=_count(0), default=0, help="torch threads for a CPU policy (default 0: torch's own)")
-    p.add_argument("--max-clients", type=_count(1), default=4, help="connections served at once (default 4)")
+    p.add_argument("--threads", type=whole(0, 1024), default=0, help="torch threads for a CPU policy (default 0: torch's own)")
+    p.add_argument("--max-clients", type=whole(1, 1024), default=4, help="connections served at once (default 4)")
 
 
 def main(args: argparse.Namespace) -> int:

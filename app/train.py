@@ -17,21 +17,13 @@ import os
 import sys
 from pathlib import Path
 
-
-def _positive(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a whole number: {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
-    return value
+from app.argtypes import whole
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", required=True, help="training config (YAML), e.g. configs/train/tiny.yaml")
     p.add_argument("--resume", action="store_true", help="go on from the latest checkpoint in the config's out folder")
-    p.add_argument("--max-steps", type=_positive, metavar="N",
+    p.add_argument("--max-steps", type=whole(1), metavar="N",
                    help="stop at step N (the learning-rate schedule still spans the config's steps)")
     p.add_argument("--out", help="override the config's out folder (relative to the working directory)")
 

@@ -57,6 +57,15 @@ def error_of(path: Path, **kw: Path) -> str:
     return message
 
 
+def one_line(exc_type: type[BaseException], fn) -> str:
+    """fn() raises exc_type with a message of one line; that message."""
+    with pytest.raises(exc_type) as info:
+        fn()
+    msg = str(info.value)
+    assert msg and "\n" not in msg
+    return msg
+
+
 def start_xvfb(display: str, screen: str = "800x600x24") -> tuple[subprocess.Popen, str]:
     """Start Xvfb on `display` and wait for its socket."""
     proc = subprocess.Popen(["Xvfb", display, "-screen", "0", screen, "-nolisten", "tcp"],

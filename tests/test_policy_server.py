@@ -21,7 +21,7 @@ import torch
 
 from app.serve_policy import add_arguments, main
 from tests.conftest import CONFIGS, REPO
-from tests.helpers import wait_for_line
+from tests.helpers import one_line, wait_for_line
 from trainer.data import DatasetSpec, Normalizer, ReplayBuffer
 from trainer.data.augment import decode_jpeg, eval_image
 from trainer.data.samples import action_chunk
@@ -73,14 +73,6 @@ def _valid_step(buf: ReplayBuffer) -> int:
     valid = buf.array("valid")
     first, end = buf.episode_bounds(0)
     return next(t for t in range(first + 5, end - 20) if valid[t])
-
-
-def _one_line(exc_type, fn) -> str:
-    with pytest.raises(exc_type) as info:
-        fn()
-    msg = str(info.value)
-    assert msg and "\n" not in msg
-    return msg
 
 
 # ---- loading and predicting ----------------------------------------------------------------------------
@@ -170,18 +162,18 @@ def test_act_checkpoint_loads_and_predicts(checkpoints, cotraining_datasets):
     assert torch.load(checkpoints["act"], weights_only=False)["layout"]["sides"] == buf.sides
 
 
-def test_missing_unreadable_and_foreign_checkpoints_are_one_line(tmp_path):
-    assert "no such file" in _one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "none.pt"))
+def test_missing_unreadable_and_foreign_checkpoints_areone_line(tmp_path):
+    assert "no such file" in one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "none.pt"))
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint at all")
-    assert "unreadable" in _one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "junk.pt"))
+    assert "unreadable" in one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "junk.pt"))
     torch.save({"state_dict": {"w": torch.zeros(2)}}, tmp_path / "foreign.pt")
-    assert "not a dexwild training checkpoint" in _one_line(CheckpointError,
+    assert "not a dexwild training checkpoint" in one_line(CheckpointError,
                                                              lambda: PolicyRunner.load(tmp_path / "foreign.pt"))
     torch.save({"format": "dexwild-train-checkpoint", "version": 1, "step": 1, "model": {}, "normalizers": [],
                 "policy": {"config": {"kind": "nonsense"}, "shapes": {}}}, tmp_path / "odd.pt")
-    assert "does not make a policy" in _one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "odd.pt"))
+    assert "does not make a policy" in one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "odd.pt"))
     (tmp_path / "empty").mkdir()
-    assert "without checkpoints" in _one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "empty"))
+    assert "without checkpoints" in one_line(CheckpointError, lambda: PolicyRunner.load(tmp_path / "empty"))
 
 
 def test_bad_observations_name_the_field(runner, cotraining_datasets):
@@ -191,7 +183,7 @@ def test_bad_observations_name_the_field(runner, cotraining_datasets):
 
     def bad(**kw) -> str:
         fields = {"images": good.images, "ee_pose": good.ee_pose, "timestamp": good.timestamp} | kw
-        return _one_line(ObservationError, lambda: runner.predict(Observation(**fields)))
+        return one_line(ObservationError, lambda: runner.predict(Observation(**fields)))
 
     assert "missing " + cam in bad(images={c: v for c, v in good.images.items() if c != cam})
     assert "unknown left_palm" in bad(images=good.images | {"left_palm_thumb": good.images[cam]})
@@ -336,7 +328,7 @@ def test_wire_refuses_inconsistent_headers():
         assert header["type"] == "predict" and arrays["x"].shape == (3,)
 
 
-def test_serve_policy_errors_are_one_line(tmp_path, capsys):
+def test_serve_policy_errors_areone_line(tmp_path, capsys):
     p = argparse.ArgumentParser()
     add_arguments(p)
     assert main(p.parse_args(["--checkpoint", str(tmp_path / "none.pt"), "--socket", str(tmp_path / "s")])) == 2

@@ -15,6 +15,7 @@ import torchvision.transforms.v2.functional as TF
 import zarr
 from scipy.spatial.transform import Rotation
 
+from tests.helpers import one_line
 from trainer.data import (
     AugmentConfig,
     CoTrainingSampler,
@@ -53,14 +54,6 @@ def _variant(stores, name: str, src: str = "robot") -> tuple[Path, zarr.Group]:
 def _config(stores, robot: float = 1.0, human: float = 2.0, **kw) -> DataConfig:
     kw = {"batch_size": 6, "num_workers": 0, "seed": 3, **kw}
     return DataConfig(datasets=[DatasetSpec(stores["robot"], "robot", robot), DatasetSpec(stores["human"], "human", human)], **kw)
-
-
-def _one_line_error(fn) -> str:
-    with pytest.raises(DataError) as info:
-        fn()
-    msg = str(info.value)
-    assert msg and "\n" not in msg
-    return msg
 
 
 def _batches(loader, n: int) -> list[dict[str, torch.Tensor]]:
@@ -229,7 +222,7 @@ def test_sampler_resume_continues_the_same_sequence():
     assert [b for _, b in zip(range(30), resumed)] == ref[270:]
     assert CoTrainingSampler(*args, seed=4).batch(299) == ref[299]  # a pure function of the batch index
     other = CoTrainingSampler(args[0], args[1], [1, 1, 1], 9)
-    assert "resume with the same datasets, weights and batch size" in _one_line_error(lambda: other.load_state_dict(state))
+    assert "resume with the same datasets, weights and batch size" in one_line(DataError, lambda: other.load_state_dict(state))
 
 
 # ---- normalization -----------------------------------------------------------------------------------
@@ -254,7 +247,7 @@ def test_normalization_round_trip_per_dataset(stores):
     x = np.array([[0.5, 2.0], [1.0, 2.0]])
     np.testing.assert_allclose(const.normalize("action", x), [[0, 0], [1, 0]])  # a constant dim maps to 0
     np.testing.assert_allclose(const.unnormalize("action", const.normalize("action", x)), x)
-    assert "foreign or damaged checkpoint" in _one_line_error(lambda: Normalizer.from_dict({"kind": "minmax", "action": {}}))
+    assert "foreign or damaged checkpoint" in one_line(DataError, lambda: Normalizer.from_dict({"kind": "minmax", "action": {}}))
 
 
 def test_batches_are_normalized_with_their_own_dataset(stores):
@@ -344,7 +337,7 @@ def test_evaluation_pass_visits_every_valid_sample_once(stores):
 # ---- bad input: one line each ------------------------------------------------------------------------
 def test_data_errors_are_one_clear_line(stores, tmp_path):
     def fails(cfg: DataConfig) -> str:
-        return _one_line_error(lambda: make_loader(cfg))
+        return one_line(DataError, lambda: make_loader(cfg))
 
     def cfg(*paths, **kw):
         return DataConfig(datasets=[DatasetSpec(p) for p in paths], num_workers=0, **kw)

@@ -20,6 +20,7 @@ import yaml
 
 from app.train import add_arguments, main
 from tests.conftest import CONFIGS, REPO
+from tests.helpers import one_line
 from trainer.data import DataError, DatasetSpec
 from trainer.train import (
     CheckpointError,
@@ -65,14 +66,6 @@ def _config(datasets, out: Path, **kw):
 
 def _quiet(_: str) -> None:
     pass
-
-
-def _one_line(exc_type, fn) -> str:
-    with pytest.raises(exc_type) as info:
-        fn()
-    msg = str(info.value)
-    assert msg and "\n" not in msg
-    return msg
 
 
 def _rows(out: Path) -> list[dict[str, str]]:
@@ -149,7 +142,7 @@ def test_resume_reproduces_the_loss_sequence_bit_for_bit(datasets, tmp_path, wor
 
 def test_without_resume_an_existing_run_is_not_overwritten(datasets, trained):
     c = _trained_config(datasets, trained.out)  # refused before anything is written: the shared run stays as it is
-    msg = _one_line(TrainingError, lambda: train(c, max_steps=44, log=_quiet))
+    msg = one_line(TrainingError, lambda: train(c, max_steps=44, log=_quiet))
     assert "--resume" in msg and "step 40" in msg
 
 
@@ -170,7 +163,7 @@ def test_non_finite_loss_stops_naming_the_step_and_the_last_good_checkpoint(data
     # therefore not good), so step 42's loss is not finite.
     diverge = _trained_config(datasets, out, checkpoint_every=1, keep_checkpoints=5, optimizer__lr=1e30,
                               optimizer__grad_clip_norm=None)
-    msg = _one_line(TrainingError, lambda: train(diverge, resume=True, max_steps=60, log=_quiet))
+    msg = one_line(TrainingError, lambda: train(diverge, resume=True, max_steps=60, log=_quiet))
     assert "at step 42" in msg and f"last good checkpoint: {checkpoint_path(out, 40)}" in msg, msg
     assert "step-00000041.pt holds the weights" in msg
     assert not checkpoint_path(out, 42).exists()
@@ -217,30 +210,30 @@ def test_a_killed_checkpoint_write_leaves_the_previous_one_loadable(datasets, tr
     assert any("did not finish" in s for s in said)
 
 
-def test_truncated_and_foreign_checkpoints_are_one_line(datasets, trained, tmp_path):
+def test_truncated_and_foreign_checkpoints_areone_line(datasets, trained, tmp_path):
     out = _copy_of_trained(trained, tmp_path)
     c = _trained_config(datasets, out)
     data = trained.last_checkpoint.read_bytes()
     truncated = checkpoint_path(out, 44)
     truncated.write_bytes(data[: len(data) // 2])
-    msg = _one_line(CheckpointError, lambda: train(c, resume=True, max_steps=46, log=_quiet))
+    msg = one_line(CheckpointError, lambda: train(c, resume=True, max_steps=46, log=_quiet))
     assert str(truncated) in msg and "truncated" in msg
     truncated.unlink()
     foreign = checkpoint_path(out, 45)
     torch.save({"state_dict": {"w": torch.zeros(3)}}, foreign)  # e.g. a timm or Lightning file
-    msg = _one_line(CheckpointError, lambda: load_checkpoint(foreign))
+    msg = one_line(CheckpointError, lambda: load_checkpoint(foreign))
     assert "not a dexwild training checkpoint" in msg
     foreign.unlink()
     # A checkpoint of another policy (ACT vs diffusion) is refused before its weights are loaded.
     other = _trained_config(datasets, out, policy__kind="act")
-    assert "another policy" in _one_line(TrainingError, lambda: train(other, resume=True, max_steps=44, log=_quiet))
-    assert "no such file" in _one_line(CheckpointError, lambda: load_checkpoint(tmp_path / "nothing.pt"))
+    assert "another policy" in one_line(TrainingError, lambda: train(other, resume=True, max_steps=44, log=_quiet))
+    assert "no such file" in one_line(CheckpointError, lambda: load_checkpoint(tmp_path / "nothing.pt"))
 
 
-def test_bad_paths_and_configs_are_one_line(datasets, tmp_path, capsys):
+def test_bad_paths_and_configs_areone_line(datasets, tmp_path, capsys):
     c = _config(datasets, tmp_path / "run")
     c.data.datasets[1].path = tmp_path / "no-such.zarr"
-    assert "no-such.zarr" in _one_line(DataError, lambda: train(c, max_steps=2, log=_quiet))
+    assert "no-such.zarr" in one_line(DataError, lambda: train(c, max_steps=2, log=_quiet))
     # `dexwild train` on the shipped tiny config, whose datasets do not exist here.
     p = argparse.ArgumentParser()
     add_arguments(p)
@@ -251,10 +244,10 @@ def test_bad_paths_and_configs_are_one_line(datasets, tmp_path, capsys):
     bad = tmp_path / "bad.yaml"
     text = TINY.read_text().replace("horizon: 16                     # = data.action_horizon", "horizon: 8")
     bad.write_text(text)
-    msg = _one_line(ConfigError, lambda: load_train_config(bad))
+    msg = one_line(ConfigError, lambda: load_train_config(bad))
     assert "policy.horizon" in msg and "action_horizon" in msg
     bad.write_text(TINY.read_text().replace("steps: 200", "steps: 0"))
-    assert "steps" in _one_line(ConfigError, lambda: load_train_config(bad))
+    assert "steps" in one_line(ConfigError, lambda: load_train_config(bad))
 
 
 # ---- DDP ----------------------------------------------------------------------------------------------
