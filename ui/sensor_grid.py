@@ -37,7 +37,7 @@ class DeviceTiles(QWidget):
             grid.setColumnStretch(c, 1)  # the tiles share a wider screen's room evenly
         if extra is not None:
             used = len(names) % columns
-            row = len(names) // columns if used else (len(names) + columns - 1) // columns
+            row = len(names) // columns  # the last row when it has room, else the next one
             grid.addWidget(extra, row, used, 1, columns - used)
 
     def update_health(self, devices: list[DeviceHealth]) -> None:

@@ -68,8 +68,7 @@ class RecordingIndicator(QLabel):
         super().__init__(parent)
         self.setAlignment(Qt.AlignCenter)
         self.setMinimumHeight(56)
-        self.recording = None
-        self.setStyleSheet(self._sheet(style.IDLE))
+        self.recording = None  # show_state below sets the sheet (None differs from False)
         # As wide as the longest it says: the bar must not grow (and shift its row) when REC starts.
         font = QFont(self.font())
         font.setPixelSize(style.BIG_FONT_PX)

@@ -369,17 +369,14 @@ class Uploader:
         stores the episode (nothing sent)."""
         url = getattr(self.queue.get(entry.episode_id), url_field)
 
-        def progress(offset: int) -> None:
-            done = before + offset
-            with self._lock:
-                self._current_done = done
-                self._samples.append((time.monotonic(), done))
-            self.queue.update(entry.episode_id, bytes_confirmed=done)
-
         def sent(position: int) -> None:  # within a chunk: for the bar and the rate, not the queue
             with self._lock:
                 self._current_done = before + position
                 self._samples.append((time.monotonic(), before + position))
+
+        def progress(offset: int) -> None:  # confirmed by the server: the queue too
+            sent(offset)
+            self.queue.update(entry.episode_id, bytes_confirmed=before + offset)
 
         for _ in range(3):
             new = url is None or not self._client.owns(url)  # a changed server_url: old URLs are not its

@@ -15,6 +15,7 @@ failed or killed export leaves no half dataset under the name.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import secrets
@@ -108,11 +109,11 @@ def _names(rb: ReplayBuffer, widths: dict[str, int]) -> dict[str, list[str]]:
     return {k: known[k] if len(known[k]) == w else [f"{k}_{i}" for i in range(w)] for k, w in widths.items()}
 
 
-def _decode(rb: ReplayBuffer, camera: str, i: int, size: tuple[int, int]) -> np.ndarray:
-    """Step i's frame as RGB; an invalid step (no JPEG) is black, its `valid` says so."""
+def _decode(rb: ReplayBuffer, camera: str, i: int, size: tuple[int, int]) -> np.ndarray | None:
+    """Step i's frame as RGB; None for an invalid step (no JPEG: the video shows black, `valid` says so)."""
     jpeg = rb.image_array(camera, i)
     if len(jpeg) == 0:
-        return np.zeros(size + (3,), np.uint8)
+        return None
     rgb = decode_jpeg(jpeg, f"{rb.path}: {camera} step {i}")  # DataError when damaged
     if rgb.shape[:2] != size:
         raise ExportError(f"{rb.path}: {camera} step {i} is {rgb.shape[1]}x{rgb.shape[0]}, not {size[1]}x{size[0]}")
@@ -146,10 +147,10 @@ class _Writer:
         tasks = list(rb.attrs.get("tasks") or [])
         self.episode_tasks = [str(tasks[e]) if e < len(tasks) and tasks[e] else "unknown" for e in range(n)]
         self.tasks = list(dict.fromkeys(self.episode_tasks))  # first-seen order -> task_index
+        self.task_index = {t: i for i, t in enumerate(self.tasks)}
         ids = list(rb.attrs.get("episode_ids") or [])
         self.episode_ids = [str(ids[e]) if e < len(ids) else "" for e in range(n)]
-        size = int(rb.attrs.get("image_size", 224))
-        self.size = (size, size)
+        self.size = (rb.image_size, rb.image_size)
         fields = [(k, pa.list_(pa.float32(), self.widths[z])) for k, z in VECTORS.items()]
         fields += [(k, pa.bool_() if dt == "bool" else pa.int64()) for k, (_, dt) in SCALARS.items()]
         fields += [(k, pa.float32() if dt == "float32" else pa.int64()) for k, dt in INDEX_FEATURES.items()]
@@ -181,7 +182,7 @@ class _Writer:
         frame = np.arange(n, dtype=np.int64)
         cols.update({"timestamp": (frame / self.fps).astype(np.float32), "frame_index": frame,
                      "episode_index": np.full(n, e, np.int64), "index": np.arange(start, stop, dtype=np.int64),
-                     "task_index": np.full(n, self.tasks.index(self.episode_tasks[src]), np.int64)})
+                     "task_index": np.full(n, self.task_index[self.episode_tasks[src]], np.int64)})
         return cols
 
     def _write_rows(self, cols: dict[str, np.ndarray]) -> dict[str, int]:
@@ -223,8 +224,8 @@ class _Writer:
         kept = []
         for i in range(start, stop):
             rgb = _decode(self.rb, camera, i, self.size)
-            v.add(rgb)
-            if i in sample and len(self.rb.image_array(camera, i)):
+            v.add(rgb if rgb is not None else np.zeros(self.size + (3,), np.uint8))
+            if i in sample and rgb is not None:
                 kept.append(rgb[::2, ::2])  # half resolution is plenty for per-channel statistics
         stats = image_stats(np.stack(kept)) if kept else image_stats(np.zeros((1, 2, 2, 3), np.uint8))
         meta = {f"videos/{key}/chunk_index": r.chunk, f"videos/{key}/file_index": r.file,
@@ -284,8 +285,7 @@ class _Writer:
         meta.mkdir(parents=True, exist_ok=True)
         # Vectors over all frames at once (exact quantiles); video stats from the episodes' samples.
         whole = {k: vector_stats(self.rb.array(z)) for k, z in VECTORS.items()}
-        stats = {k: aggregate([p[k] for p in parts]) for k in parts[0]}
-        stats.update(whole)
+        stats = {k: whole[k] if k in whole else aggregate([p[k] for p in parts]) for k in parts[0]}
         (meta / "stats.json").write_text(json.dumps(to_lists(stats), indent=2))
         pd.DataFrame({"task_index": range(len(self.tasks))}, index=pd.Index(self.tasks, name="task")
                      ).to_parquet(meta / "tasks.parquet")
@@ -333,7 +333,7 @@ def export_lerobot(config: ExportConfig) -> ExportSummary:
     tmp.mkdir()  # with the umask's mode, which the export keeps
     writer = None
     try:
-        writer = _Writer(rb, tmp, ExportConfig(**{**config.__dict__, "out": out}), fps)
+        writer = _Writer(rb, tmp, dataclasses.replace(config, out=out), fps)
         summary = writer.run()
         os.replace(tmp, out)  # onto a missing or empty folder: atomic on one file system
     except BaseException:

@@ -88,7 +88,7 @@ class VideoFile:
         return self.frames / self.fps
 
     def size_bytes(self) -> int:
-        return self.path.stat().st_size if self.path.exists() else 0
+        return self.path.stat().st_size  # created when the file was opened
 
     def close(self) -> None:
         if self._out is not None:

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from trainer.infer.chunk import ActionChunk
-from trainer.infer.wire import Closed, Limits, WireError, receive, send
+from trainer.infer.wire import IMAGE_PREFIX, Closed, Limits, WireError, receive, send
 
 Address = Path | str | int  # a Unix socket path, or a TCP port on 127.0.0.1
 
@@ -77,7 +77,7 @@ class PolicyClient:
 
     def predict(self, images: dict[str, np.ndarray], ee_pose: np.ndarray, timestamp: float) -> ActionChunk:
         """The chunk for one observation: images camera -> (H, W, 3) uint8 RGB, ee_pose (n, S*9) oldest first."""
-        arrays = {f"image/{name}": img for name, img in images.items()}
+        arrays = {f"{IMAGE_PREFIX}{name}": img for name, img in images.items()}
         arrays["ee_pose"] = np.asarray(ee_pose, np.float64)
         answer, out = self.request({"type": "predict", "timestamp": float(timestamp)}, arrays)
         try:

@@ -18,6 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from trainer.infer.chunk import ActionChunk, join_poses, relative_actions, split_poses
+from trainer.process.representation import rot6d_to_matrix
 from yamlconfig import ConfigValueError
 
 
@@ -80,8 +81,7 @@ class TemporalEnsembler:
             pos.append(np.tensordot(w, np.stack(preds_p[k]), axes=1))
             rot6.append(np.tensordot(w, np.stack(preds_r[k]), axes=1))
             joints.append(np.tensordot(w, np.stack(preds_j[k]), axes=1))
-        r6 = np.stack(rot6)  # (Ta, S, 6) averaged, not orthonormal: made so by the round trip below
-        _, R = split_poses(np.concatenate([np.zeros((n, self.sides, 3)), r6], axis=-1).reshape(n, -1), self.sides)
+        R = rot6d_to_matrix(np.stack(rot6))  # the averaged (Ta, S, 6), made orthonormal again
         ee_pose = join_poses(np.stack(pos), R)
         hand_joints = np.stack(joints)
         return dataclasses.replace(chunk, ee_pose=ee_pose, hand_joints=hand_joints,

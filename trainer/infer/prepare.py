@@ -10,11 +10,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from trainer.data.augment import eval_image
 from trainer.infer.chunk import Observation, ObservationError, split_poses
+from trainer.process.images import square
 from trainer.process.representation import build_state
 
 DATASET_IMAGE_SIZE = 224  # docs/FORMAT.md: the stored palm images are 224 x 224
@@ -51,15 +51,8 @@ def layouts(action_dim: int, state_dim: int) -> list[tuple[int, int, int]]:
 
 
 def square_view(rgb: np.ndarray, size: int = DATASET_IMAGE_SIZE) -> np.ndarray:
-    """Centre square crop resized to `size`, as `dexwild process` stores a palm frame (without its JPEG)."""
-    h, w = rgb.shape[:2]
-    s = min(h, w)
-    y0, x0 = (h - s) // 2, (w - s) // 2
-    crop = rgb[y0 : y0 + s, x0 : x0 + s]
-    if s == size:
-        return np.ascontiguousarray(crop)
-    interpolation = cv2.INTER_AREA if s > 2 * size else cv2.INTER_LINEAR
-    return cv2.resize(crop, (size, size), interpolation=interpolation)
+    """As `dexwild process` stores a palm frame (without its JPEG)."""
+    return square(rgb, size)
 
 
 def check_image(name: str, img: object) -> np.ndarray:

@@ -10,7 +10,6 @@ datasets' (the checkpoint's `layout`); the state history follows from the policy
 """
 from __future__ import annotations
 
-import hashlib
 import threading
 import time
 from pathlib import Path
@@ -19,6 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from contract.manifest import sha256_file
 from trainer.data import DataError, Normalizer
 from trainer.infer.chunk import ActionChunk, Observation, absolute_targets
 from trainer.infer.prepare import Layout, check_poses, check_timestamp, images_input, layouts, state_input
@@ -26,15 +26,6 @@ from trainer.policy import EncoderWeightsError, Policy, PolicyConfigError, build
 from trainer.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
 LEAP_JOINTS = (17, 16)  # LEAP V2, v1: the layout preferred when the widths fit two
-HASH_BLOCK = 1 << 20
-
-
-def file_digest(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while block := f.read(HASH_BLOCK):
-            h.update(block)
-    return h.hexdigest()
 
 
 def resolve_checkpoint(path: str | Path) -> Path:
@@ -59,9 +50,9 @@ def _device(name: str) -> torch.device:
         raise CheckpointError(f"device {name!r}: not a torch device (cpu, cuda, cuda:N or auto)") from None
 
 
-def _layout(ckpt: dict[str, Any], policy: Policy, path: Path, sides: int | None) -> Layout:
+def _layout(ckpt: dict[str, Any], saved: dict[str, Any], policy: Policy, path: Path, sides: int | None) -> Layout:
+    """`saved`: the checkpoint's `layout` ({} when it has none)."""
     s = policy.shapes
-    saved = ckpt.get("layout") if isinstance(ckpt.get("layout"), dict) else {}
     if sides is None and isinstance(saved.get("sides"), list):
         sides = len(saved["sides"])  # written by `dexwild train` since the checkpoint carries it
     fits = [f for f in layouts(s.action_dim, s.state_dim) if sides is None or f[0] == sides]
@@ -114,12 +105,12 @@ class PolicyRunner:
                                   f"give a checkpoint written by `dexwild train`") from None
         if normalizer.dim("action") != policy.shapes.action_dim or normalizer.dim("state") != policy.shapes.state_dim:
             raise CheckpointError(f"checkpoint {path}: its normalizer does not fit its policy (a damaged checkpoint)")
-        layout = _layout(ckpt, policy, path, sides)
+        saved = ckpt.get("layout") if isinstance(ckpt.get("layout"), dict) else {}
+        layout = _layout(ckpt, saved, policy, path, sides)
         if hz is None:  # the datasets' policy_hz, as the checkpoint carries it
-            saved = ckpt.get("layout") if isinstance(ckpt.get("layout"), dict) else {}
             hz = float(saved.get("policy_hz") or DEFAULT_HZ)
         step = int(ckpt["step"])
-        model_id = f"{policy.kind}-{file_digest(path)[:12]}-step{step}"
+        model_id = f"{policy.kind}-{sha256_file(path)[:12]}-step{step}"
         return cls(policy.to(dev), normalizer, layout, model_id, step, dev, hz, seed)
 
     def info(self) -> dict[str, Any]:

@@ -24,10 +24,9 @@ import numpy as np
 from trainer.infer.chunk import ActionChunk, Observation, ObservationError
 from trainer.infer.client import Address
 from trainer.infer.ensemble import EnsembleConfig, TemporalEnsembler
-from trainer.infer.wire import Closed, Limits, WireError, encode, receive
+from trainer.infer.wire import IMAGE_PREFIX, Closed, Limits, WireError, encode, receive
 
 log = logging.getLogger(__name__)
-IMAGE_PREFIX = "image/"
 
 
 class ServerError(RuntimeError):

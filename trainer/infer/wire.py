@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 MAGIC = b"DXP1"
+IMAGE_PREFIX = "image/"  # a request's palm image arrays are named image/<camera>
 PREFIX = struct.Struct("<4sIQ")
 DTYPES = {"uint8": np.dtype("<u1"), "int64": np.dtype("<i8"), "float32": np.dtype("<f4"), "float64": np.dtype("<f8")}
 MAX_ARRAYS = 32

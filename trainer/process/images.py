@@ -7,6 +7,20 @@ import numpy as np
 from contract.frames import upright
 
 
+def square(img: np.ndarray, size: int) -> np.ndarray:
+    """The centre square of `img`, resized to size x size."""
+    h, w = img.shape[:2]
+    s = min(h, w)
+    y0, x0 = (h - s) // 2, (w - s) // 2
+    crop = img[y0 : y0 + s, x0 : x0 + s]
+    if s == size:
+        return np.ascontiguousarray(crop)
+    # Area averaging only pays for strong reductions; 240 -> 224 is near 1:1, where bilinear looks the
+    # same and costs a quarter (0.09 vs 0.42 ms a frame).
+    interpolation = cv2.INTER_AREA if s > 2 * size else cv2.INTER_LINEAR
+    return cv2.resize(crop, (size, size), interpolation=interpolation)
+
+
 def policy_image(jpeg: bytes, rotation: int, size: int, quality: int) -> bytes:
     """Undo the mounting rotation, centre-crop to a square, resize, re-encode."""
     # libjpeg only warns on stderr about most damage; a frame cut short or not a JPEG is refused here.
@@ -15,14 +29,7 @@ def policy_image(jpeg: bytes, rotation: int, size: int, quality: int) -> bytes:
     img = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
     if img is None:
         raise ValueError("not a decodable JPEG")
-    img = upright(img, rotation)
-    h, w = img.shape[:2]
-    s = min(h, w)
-    y0, x0 = (h - s) // 2, (w - s) // 2
-    # Area averaging only pays for strong reductions; 240 -> 224 is near 1:1, where bilinear looks the
-    # same and costs a quarter (0.09 vs 0.42 ms a frame).
-    interpolation = cv2.INTER_AREA if s > 2 * size else cv2.INTER_LINEAR
-    img = cv2.resize(img[y0 : y0 + s, x0 : x0 + s], (size, size), interpolation=interpolation)
+    img = square(upright(img, rotation), size)
     ok, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, quality])
     return buf.tobytes()
 
