@@ -4,8 +4,8 @@ added here that streams the body to a file and fsyncs it).
 
 Prints, per variant: MB/s over the whole set (for tus: from an episode's first request to its
 `stored` answer, so verification and the move into the raw store are included), the ratio to PUT,
-the server process's CPU seconds per GB (and the kernel's share of them) and the client's; then the
-time from the last byte sent to the `stored` answer for one large episode, both normally and after a
+the server's CPU seconds per GB (its process and its hashing child; and the kernel's share) and the
+client's; then the time from the last byte sent to the `stored` answer for one large episode, both normally and after a
 server restart mid-upload (when the sha256 must be read back from disk).
 
 The variants take turns episode by episode, in a shuffled order, and each round's ratio compares the
@@ -104,9 +104,17 @@ class ServerProcess:
         raise SystemExit("the benchmark server did not start")
 
     def cpu_s(self) -> tuple[float, float]:
-        """(user, kernel) CPU seconds of the server process so far."""
-        t = psutil.Process(self.proc.pid).cpu_times()
-        return t.user, t.system
+        """(user, kernel) CPU seconds of the server so far: its process and the children it runs (the
+        hashing process). A child's time counts while it lives; it lives as long as the server."""
+        proc = psutil.Process(self.proc.pid)
+        user = kernel = 0.0
+        for p in [proc, *proc.children(recursive=True)]:
+            try:
+                t = p.cpu_times()
+            except psutil.NoSuchProcess:
+                continue
+            user, kernel = user + t.user, kernel + t.system
+        return user, kernel
 
     def stop(self) -> None:
         self.proc.terminate()

@@ -175,10 +175,11 @@ def test_a_server_killed_before_storing_complete_uploads_stores_them_at_start(tm
     table = UploadTable(store)
     for role, f in (("manifest", ep.json), ("mcap", ep.mcap)):
         info = UploadInfo.from_request(table.new_id(), f.stat().st_size, metadata(ep, role), "rig-1")
-        w = ChunkWriter(table.create(info), None)
+        w = ChunkWriter(table.create(info), None, table.hashes)
         w.write([f.read_bytes()])
         w.commit()
         w.close()
+    table.close()
     with LiveServer(config_for(store)) as s:
         assert state(s.port, ep.episode_id)["state"] == "stored"
         assert raw_files(store)[0].read_bytes() == ep.mcap.read_bytes()

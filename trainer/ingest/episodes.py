@@ -19,7 +19,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from contract.manifest import Manifest, ManifestError, manifest_path, read_manifest, sha256_file
+from contract.manifest import Manifest, ManifestError, manifest_path, read_manifest
 from trainer.ingest.jobs import EpisodeRecord, IngestDB
 from trainer.ingest.uploads import DISK_FULL, Upload, UploadInfo, UploadTable
 from trainer.store import RawStore, StoreError
@@ -155,7 +155,7 @@ class EpisodeBook:
                            f"{manifest.sha256[:12]}...")
         if mcap_u.info.length != manifest.bytes:
             raise Rejected(f"the MCAP upload is {mcap_u.info.length} bytes, its manifest says {manifest.bytes}")
-        sha = mcap_u.hasher.hexdigest() if mcap_u.hasher is not None else sha256_file(mcap_u.data_path)
+        sha = self.uploads.sha256(mcap_u)
         if sha != manifest.sha256:
             raise Rejected(f"the received MCAP's sha256 {sha[:12]}... does not match its manifest's "
                            f"{manifest.sha256[:12]}... (corrupted in transit); send it again")
@@ -166,7 +166,7 @@ class EpisodeBook:
         conflict = ""
         for u in uploads:
             if u.info.role == "mcap":
-                sha = u.hasher.hexdigest() if u.hasher is not None else sha256_file(u.data_path)
+                sha = self.uploads.sha256(u)
                 if rec.sha256 not in (sha, u.info.sha256):  # the same file (even if damaged in transit)
                     conflict = f"episode {rec.episode_id} is already stored with another file; not replacing it"
             else:

@@ -1,8 +1,8 @@
 """One PATCH body into an upload's data file: streamed, never held whole, counted only once durable.
 
-The body is gathered into blocks of `write_block_bytes`; a worker thread writes (and hashes) each
-block while the next one arrives. The request is watched while it streams: a newer PATCH on the same
-upload (the client reconnected; this connection is dead but the server has not noticed) or
+The body is gathered into blocks of `write_block_bytes`; a worker thread writes each block (and
+tells the hash worker) while the next one arrives. The request is watched while it streams: a newer
+PATCH on the same upload (the client reconnected; this connection is dead but the server has not noticed) or
 `body_idle_timeout_s` without a byte (a half-open connection) ends it. How it ended decides what
 counts: bytes of a chunk without a checksum that arrived in order are kept (fsynced); a chunk with a
 checksum counts only whole and matching; a chunk past the upload's length or a failed write counts
@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from starlette.requests import ClientDisconnect, Request
 
 from trainer.ingest.config import ServerConfig
+from trainer.ingest.hashing import HashWorker
 from trainer.ingest.uploads import DISK_FULL, ChunkWriter, Upload
 
 log = logging.getLogger(__name__)
@@ -58,12 +59,12 @@ async def in_thread(pool: Executor, fn, *args):
 
 
 async def receive(request: Request, upload: Upload, checksum: tuple[str, bytes] | None, config: ServerConfig,
-                  pool: Executor) -> Refusal | None:
+                  pool: Executor, hashes: HashWorker) -> Refusal | None:
     """Stream the body into the data file; None when the chunk was committed whole. The caller holds
     the upload's write lock."""
     loop = asyncio.get_running_loop()
     try:
-        writer: ChunkWriter = await in_thread(pool, ChunkWriter, upload, checksum)
+        writer: ChunkWriter = await in_thread(pool, ChunkWriter, upload, checksum, hashes)
     except OSError as e:  # e.g. no room even for the small marker of a checksum chunk
         return Refusal(507 if e.errno in DISK_FULL else 500, f"the server cannot write ({e.strerror or e}); retry later")
     pump = _Pump(last=loop.time())
@@ -104,8 +105,8 @@ async def receive(request: Request, upload: Upload, checksum: tuple[str, bytes] 
 
 async def _pump(request: Request, upload: Upload, writer: ChunkWriter, pump: _Pump, config: ServerConfig,
                 pool: Executor) -> None:
-    """Receive the body into blocks; each block is written (and hashed) by a worker thread while the
-    next one arrives, so the network and the disk work overlap. At most two blocks in memory."""
+    """Receive the body into blocks; each block is written by a worker thread while the next one
+    arrives, so the network and the disk work overlap. At most two blocks in memory."""
     loop = asyncio.get_running_loop()
     room = upload.info.length - writer.pos
     block, every = config.write_block_bytes, config.fsync_every_bytes

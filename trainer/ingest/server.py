@@ -109,6 +109,7 @@ class IngestServer:
 
     def close(self) -> None:
         self._pool.shutdown(wait=True)
+        self.uploads.close()
         self.db.close()
 
     async def _in_thread(self, fn: Callable[..., Any], *args: Any) -> Any:
@@ -259,7 +260,7 @@ class IngestServer:
             if offset != upload.durable_offset:
                 return _text(409, f"Upload-Offset {offset} is not the server's {upload.durable_offset} (HEAD, then resume)",
                              {"Upload-Offset": str(upload.durable_offset)})
-            refused = await receive(request, upload, checksum, self.config, self._pool)
+            refused = await receive(request, upload, checksum, self.config, self._pool, self.uploads.hashes)
             if refused is not None:
                 return _text(refused.status, refused.message, {"Upload-Offset": str(upload.durable_offset)})
         headers = {"Upload-Offset": str(upload.durable_offset), "Upload-Expires": self._expires(upload)}

@@ -23,8 +23,9 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from contract.manifest import fsync_dir, write_atomic
+from contract.manifest import fsync_dir, sha256_file, write_atomic
 from contract.names import UnsafeName, check_label, check_name
+from trainer.ingest.hashing import HashWorker
 
 UPLOADS = "uploads"
 ROLES = ("manifest", "mcap")
@@ -112,9 +113,10 @@ class Upload:
         self.info_path = folder / f"{info.upload_id}.json"
         self.pending_path = folder / f"{info.upload_id}.pending"
         self.durable_offset = 0  # bytes fsynced in the data file: the only offset ever reported
-        # sha256 over data[:durable_offset], kept while this process wrote every byte of it; None after
-        # a restart (completion then reads the file back).
-        self.hasher: Any | None = hashlib.sha256()
+        # Bytes handed in order, from byte 0, to the table's hash worker (which then knows the file's
+        # sha256); None when it cannot (after a restart, or a cut the worker could not follow):
+        # completion then reads the file back.
+        self.hashed: int | None = 0
         self.write_lock: Any = None  # an asyncio.Lock, made by the server on first use
         self.stop_requested: Any = None  # an asyncio.Event: a newer PATCH wants this upload
         self.removed = False
@@ -136,16 +138,17 @@ class Upload:
 
 class ChunkWriter:
     """Writes one PATCH body into an upload's data file. Runs its I/O in a worker thread, one call at
-    a time (the server's per-upload lock sees to that). Bytes count only after `commit()`."""
+    a time (the server's per-upload lock sees to that). Bytes count only after `commit()`. What is
+    written is handed to the hash worker as it goes (the upload's sha256, for completion); a chunk's
+    own checksum, when the client sends one, is computed here."""
 
-    def __init__(self, upload: Upload, checksum: tuple[str, bytes] | None) -> None:
+    def __init__(self, upload: Upload, checksum: tuple[str, bytes] | None, hashes: HashWorker) -> None:
         self.upload = upload
+        self.hashes = hashes
         self.start = upload.durable_offset
         self.pos = self.start
         self.checksum = checksum
         self._chunk_hash = hashlib.new(checksum[0]) if checksum else None
-        self._start_hasher = upload.hasher.copy() if upload.hasher is not None else None
-        self._hasher = upload.hasher.copy() if upload.hasher is not None else None
         if checksum:  # announced durably before the first unverified byte lands (see module doc)
             write_atomic(upload.pending_path, str(self.start))
         self.failed: OSError | None = None
@@ -164,11 +167,12 @@ class ChunkWriter:
         except OSError as e:
             self.failed = e  # the file may hold part of these bytes: only a rollback may follow
             raise
-        self.pos += total
-        for p in pieces:
-            if self._hasher is not None:
-                self._hasher.update(p)
-            if self._chunk_hash is not None:
+        start, self.pos = self.pos, self.pos + total
+        up = self.upload
+        if up.hashed == start:
+            up.hashed = self.pos if self.hashes.feed(up.info.upload_id, up.data_path, start, total) else None
+        if self._chunk_hash is not None:
+            for p in pieces:
                 self._chunk_hash.update(p)
 
     def checksum_matches(self) -> bool:
@@ -178,20 +182,27 @@ class ChunkWriter:
         """fsync, then count the bytes: from here on HEAD reports them."""
         os.fsync(self._fd)
         self.upload.durable_offset = self.pos
-        self.upload.hasher = self._hasher.copy() if self._hasher is not None else None
+        if self.upload.hashed == self.pos:
+            self.hashes.snapshot(self.upload.info.upload_id)
         self._clear_pending()
 
     def rollback(self, to_chunk_start: bool = False) -> None:
         """Cut the data file back to the last committed byte (or to where this chunk began)."""
-        if to_chunk_start and self.upload.durable_offset != self.start:
-            self.upload.durable_offset = self.start
-            self.upload.hasher = self._start_hasher
-        keep = self.upload.durable_offset
+        up = self.upload
+        if to_chunk_start and up.durable_offset != self.start:
+            up.durable_offset = self.start
+            self._forget_hash()  # the worker's restore point is past this chunk's start
+        keep = up.durable_offset
+        if up.hashed is not None and up.hashed != keep:  # back to the last commit, where it snapshotted
+            up.hashed = keep if self.hashes.restore(up.info.upload_id) else None
         os.ftruncate(self._fd, keep)
         os.fsync(self._fd)
         self.pos = keep
-        self._hasher = self.upload.hasher.copy() if self.upload.hasher is not None else None
         self._clear_pending()
+
+    def _forget_hash(self) -> None:
+        self.upload.hashed = None
+        self.hashes.forget(self.upload.info.upload_id)
 
     def close(self) -> None:
         os.close(self._fd)
@@ -202,11 +213,14 @@ class ChunkWriter:
 
 
 class UploadTable:
-    """All uploads of one store, loaded from <store>/uploads/ at start. Thread-safe."""
+    """All uploads of one store, loaded from <store>/uploads/ at start, and the process that hashes
+    their data files (close() stops it). Thread-safe."""
 
     def __init__(self, store: Path) -> None:
         self.folder = Path(store) / UPLOADS
         self.folder.mkdir(parents=True, exist_ok=True)
+        self.hashes = HashWorker()
+        self.read_back = 0  # completions whose sha256 had to be read back from the file
         self._lock = threading.Lock()
         self._uploads: dict[str, Upload] = {}
         self.problems: list[str] = []  # what loading found and removed, "file: why"
@@ -247,7 +261,7 @@ class UploadTable:
             os.close(fd)
         upload.pending_path.unlink(missing_ok=True)
         upload.durable_offset = size
-        upload.hasher = hashlib.sha256() if size == 0 else None
+        upload.hashed = 0 if size == 0 else None  # the previous process's hash went with it
         return upload
 
     def create(self, info: UploadInfo) -> Upload:
@@ -258,6 +272,19 @@ class UploadTable:
         with self._lock:
             self._uploads[info.upload_id] = upload
         return upload
+
+    def sha256(self, upload: Upload) -> str:
+        """The sha256 (hex) of a complete upload's data file: the hash worker's, else read back."""
+        if upload.hashed == upload.info.length:
+            digest = self.hashes.digest(upload.info.upload_id, upload.info.length)
+            upload.hashed = None  # the worker forgets a key once asked
+            if digest is not None:
+                return digest
+        self.read_back += 1
+        return sha256_file(upload.data_path)
+
+    def close(self) -> None:
+        self.hashes.close()
 
     def get(self, upload_id: str) -> Upload | None:
         with self._lock:
@@ -278,6 +305,7 @@ class UploadTable:
         with self._lock:
             self._uploads.pop(upload.info.upload_id, None)
         upload.removed = True
+        self.hashes.forget(upload.info.upload_id)
         self._remove_files(upload.info.upload_id, durable)
 
     def _remove_files(self, upload_id: str, durable: bool = True) -> None:
