@@ -263,7 +263,8 @@ def put_episode(server: ServerProcess, conn: http.client.HTTPConnection, episode
 
 def tus_episode(client, episode, tag: str) -> int:
     """Our uploader's tus client (uploader/tus.py), as `dexwild upload` sends an episode: manifest,
-    MCAP, then the server's word that it is stored (verified)."""
+    MCAP, and the server's word that it is stored (verified): in the last PATCH's answer, or else
+    from GET /episodes/<id>."""
     from uploader.source import Source
 
     mcap, manifest, sha = episode
@@ -275,9 +276,10 @@ def tus_episode(client, episode, tag: str) -> int:
             length = source.size()
             meta = {"episode_id": episode_id, "role": role, "sha256": digest, "filename": path.name,
                     "collector": "bench", "location": "loopback", "task": "upload"}
-            client.upload(client.create(length, meta).url, source, length, new=True)
+            word = client.upload(client.create(length, meta).url, source, length, new=True)
         total += length
-    assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id
+    if word is None or word.state != "stored" or word.sha256 != sha:
+        assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id
     return total
 
 

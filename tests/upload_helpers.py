@@ -345,8 +345,8 @@ class Proxy:
                 self.checksum_refusals += data.count(b"HTTP/1.1 460")
                 if self.hide_checksum or self.plain_tus:
                     data = data.replace(b"expiration,checksum", b"expiration,xxxxxxxx")
-                if self.plain_tus:
-                    data = re.sub(rb"(?i)dexwild-episodes: 1\r\n", b"x-other-header: 1\r\n", data)
+                if self.plain_tus:  # none of our headers: dexwild-episodes, dexwild-episode-state, -sha256
+                    data = re.sub(rb"(?i)dexwild-episode[a-z0-9-]*: [^\r]*\r\n", b"x-other-header: 1\r\n", data)
                 dst.sendall(data)
         except OSError:
             pass

@@ -36,7 +36,7 @@ from uploader.queue import (DELETE_QUEUED, DELETED_SENT, FAILED, QUEUED, UPLOADI
 from uploader.status import NOT_CONFIRMED, EpisodeView, UploadState, snapshot
 from uploader.errors import AUTH, CHECKSUM, GONE, SERVER, Interrupted, TusError
 from uploader.source import Source, TokenBucket
-from uploader.tus import TusClient
+from uploader.tus import EpisodeWord, TusClient
 
 __all__ = ["EpisodeView", "UploadState", "Uploader", "UploaderBusy"]
 
@@ -347,14 +347,16 @@ class Uploader:
         try:
             meta = base | {"role": "manifest", "sha256": hashlib.sha256(manifest_bytes).hexdigest(),
                            "filename": entry.manifest_name}
-            stored = self._send_file(entry, "manifest_url", Source(data=manifest_bytes), len(manifest_bytes), meta, 0)
-            if not stored:
+            word = self._send_file(entry, "manifest_url", Source(data=manifest_bytes), len(manifest_bytes), meta, 0)
+            if word is None or word.state != "stored":
                 meta = base | {"role": "mcap", "sha256": entry.sha256, "filename": entry.mcap_name}
                 with Source(path=mcap) as src:
-                    stored = self._send_file(entry, "mcap_url", src, entry.bytes, meta, len(manifest_bytes))
+                    word = self._send_file(entry, "mcap_url", src, entry.bytes, meta, len(manifest_bytes))
             self.queue.update(entry.episode_id, state=VERIFYING, next_attempt_unix=0, last_error="",
                               bytes_confirmed=entry.bytes + len(manifest_bytes))
             self._succeeded()
+            if word is not None and word.state == "stored" and word.sha256:
+                self._judge(entry, {"state": "stored", "sha256": word.sha256})  # verified in the answer itself
         except Interrupted:
             pass  # paused or stopping: the queue keeps the URLs, the server the offsets
         except TusError as e:
@@ -364,9 +366,9 @@ class Uploader:
                 self._current = ""
 
     def _send_file(self, entry: QueueEntry, url_field: str, source: Source, length: int, meta: dict[str, str],
-                   before: int) -> bool:
-        """Create (or resume) one upload and send it whole; True when the server says it already
-        stores the episode (nothing sent)."""
+                   before: int) -> EpisodeWord | None:
+        """Create (or resume) one upload and send it whole; the server's word on the episode: `stored`
+        (without a sha256) when it stores it already and nothing was sent."""
         url = getattr(self.queue.get(entry.episode_id), url_field)
 
         def sent(position: int) -> None:  # within a chunk: for the bar and the rate, not the queue
@@ -383,12 +385,12 @@ class Uploader:
             if new:
                 created = self._client.create(length, meta)
                 if created.already_stored:
-                    return True
+                    return EpisodeWord("stored")
                 url = created.url
                 self.queue.update(entry.episode_id, **{url_field: url})  # durable before any byte goes
             try:
-                self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent, new=new)
-                return False
+                return self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent,
+                                           new=new)
             except TusError as e:
                 if e.kind != GONE:
                     raise

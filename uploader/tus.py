@@ -43,7 +43,7 @@ from uploader.errors import (
 )
 from uploader.source import Source, TokenBucket
 
-__all__ = ["Created", "TusClient", "encode_metadata"]
+__all__ = ["Created", "EpisodeWord", "TusClient", "encode_metadata"]
 
 TUS_VERSION = "1.0.0"
 MAX_REPLY = 1 << 20  # a reply body bigger than this is not one of ours (episode JSON is < 1 KB)
@@ -56,6 +56,20 @@ MAX_CHECKSUM_RETRIES = 5  # the same chunk refused this often in a row: the file
 class Created:
     url: str | None  # None when the server says it already stores this episode (no upload needed)
     already_stored: bool = False
+
+
+@dataclass(frozen=True)
+class EpisodeWord:
+    """Our server's word on the episode in its answer to an upload's last PATCH (not tus: tusd says
+    nothing). `sha256` is the stored MCAP's, given with `stored`; then no GET /episodes/<id> is needed."""
+
+    state: str  # stored | pending | rejected
+    sha256: str = ""
+
+    @classmethod
+    def from_headers(cls, headers: dict[str, str]) -> EpisodeWord | None:
+        state = headers.get("dexwild-episode-state", "").strip().lower()
+        return cls(state, headers.get("dexwild-episode-sha256", "").strip().lower()) if state else None
 
 
 def encode_metadata(meta: dict[str, str]) -> str:
@@ -307,8 +321,8 @@ class TusClient:
         return offset, length
 
     def patch(self, url: str, offset: int, source: Source, n: int, pause_now: Callable[[], bool] | None = None,
-              on_sent: Callable[[int], None] | None = None) -> int:
-        """Send `n` bytes of `source` at `offset`; the new offset the server reports."""
+              on_sent: Callable[[int], None] | None = None) -> tuple[int, dict[str, str]]:
+        """Send `n` bytes of `source` at `offset`; the new offset the server reports, and its headers."""
         headers = {"Content-Type": "application/offset+octet-stream", "Upload-Offset": str(offset)}
         if self.checksums:
             h = hashlib.sha256()
@@ -324,12 +338,13 @@ class TusClient:
             raise TusError("the server's PATCH reply has no valid Upload-Offset", REFUSED, status) from None
         if not offset <= new <= offset + n:
             raise TusError(f"the server moved the offset from {offset} to {new} after {n} bytes", REFUSED, status)
-        return new
+        return new, reply
 
     def upload(self, url: str, source: Source, length: int, on_progress: Callable[[int], None] | None = None,
                keep_going: Callable[[], bool] | None = None, pause_now: Callable[[], bool] | None = None,
-               on_sent: Callable[[int], None] | None = None, new: bool = False) -> None:
-        """Send the rest of `source` to the upload at `url`, from the offset the server has.
+               on_sent: Callable[[int], None] | None = None, new: bool = False) -> EpisodeWord | None:
+        """Send the rest of `source` to the upload at `url`, from the offset the server has; what the
+        last PATCH's answer says of the episode (None: nothing, or nothing was left to send).
 
         keep_going() is asked between chunks, pause_now() once a second within one; on_progress gets
         the offsets the server confirms, on_sent (for display) how far a chunk has gone meanwhile.
@@ -342,13 +357,13 @@ class TusClient:
             raise TusError(f"the server holds {offset} bytes of a {length}-byte file", GONE)
         if on_progress:
             on_progress(offset)
-        refused = 0
+        refused, word = 0, None
         while offset < length:
             if keep_going is not None and not keep_going():
                 raise Interrupted()
             n = min(self.chunk_bytes, length - offset)
             try:
-                offset = self.patch(url, offset, source, n, pause_now, on_sent)
+                offset, reply = self.patch(url, offset, source, n, pause_now, on_sent)
                 refused = 0
             except TusError as e:
                 if e.status == 409 or e.kind == CHECKSUM:  # out of step or damaged: ask where it is, go on
@@ -360,6 +375,8 @@ class TusClient:
                 raise
             if on_progress:
                 on_progress(offset)
+            word = EpisodeWord.from_headers(reply) if offset == length else None
+        return word
 
     def terminate(self, url: str) -> None:
         """DELETE the upload (termination); one the server does not know is gone already."""

@@ -37,6 +37,7 @@ class Outcome:
     reason: str = ""
     conflict: bool = False  # a different file under an episode id already stored (the client gets 409)
     disk_full: bool = False  # storing failed for lack of space (507; the client retries later)
+    sha256: str = ""  # with `stored`: the stored MCAP's, told to the client with the answer
 
 
 class EpisodeBook:
@@ -134,7 +135,7 @@ class EpisodeBook:
         self._duplicates(rec, [u for u in uploads if u not in (man_u, mcap_u)])  # older complete copies
         log.info("stored %s (%d bytes, from %s)%s", episode_id, manifest.bytes, mcap_u.info.device,
                  "" if new else ", already in the raw store")
-        return Outcome("stored")
+        return Outcome("stored", sha256=manifest.sha256)
 
     def _verify(self, episode_id: str, man_u: Upload, mcap_u: Upload) -> tuple[Manifest, str]:
         raw = man_u.data_path.read_bytes()  # at most MAX_MANIFEST_BYTES: creation refuses larger
@@ -177,7 +178,7 @@ class EpisodeBook:
                 if other != rec.sha256:
                     conflict = f"episode {rec.episode_id} is already stored with another manifest; not replacing it"
             self.uploads.remove(u)
-        return Outcome("stored", conflict, conflict=bool(conflict))
+        return Outcome("stored", conflict, conflict=bool(conflict), sha256=rec.sha256)
 
     def _reject(self, episode_id: str, uploads: list[Upload], reason: str, conflict: bool = False) -> Outcome:
         mcap = [u for u in uploads if u.info.role == "mcap"]

@@ -39,6 +39,7 @@ TUS_VERSION = "1.0.0"
 TUS_EXTENSIONS = "creation,termination,expiration,checksum"
 CHECKSUMS = ("sha256", "sha1", "md5")  # tuspy's default is sha1; sha256 is what our client sends
 STATE_HEADER = "Dexwild-Episode-State"
+SHA256_HEADER = "Dexwild-Episode-Sha256"  # with `stored`: the client needs no GET /episodes/<id> to verify
 OCTET_STREAM = "application/offset+octet-stream"
 
 
@@ -269,6 +270,8 @@ class IngestServer:
         async with self._settling():
             outcome: Outcome = await self._in_thread(self.book.settle, upload.info.episode_id)
         headers[STATE_HEADER] = outcome.state
+        if outcome.state == "stored" and not outcome.conflict:
+            headers[SHA256_HEADER] = outcome.sha256
         if outcome.conflict:
             return _text(409, outcome.reason, headers)
         if outcome.disk_full:
