@@ -315,6 +315,38 @@ def test_server_over_tcp_turns_away_clients_beyond_its_limit_and_stops_with_one_
     first.close()
 
 
+def test_a_stale_socket_is_replaced_and_a_live_one_never_removed(short_dir):
+    from trainer.infer.server import ServerError, _listen
+
+    stale = short_dir / "stale.sock"
+    dead = socket.socket(socket.AF_UNIX)
+    dead.bind(str(stale))
+    dead.close()  # a server that died: its file stays, nobody listens
+    _listen(stale).close()
+    live_path = short_dir / "live.sock"
+    live = socket.socket(socket.AF_UNIX)
+    live.bind(str(live_path))
+    live.listen(0)
+    waiting = []
+    try:
+        for _ in range(3):  # fill its backlog: a busy server, which a probe cannot connect to at once
+            c = socket.socket(socket.AF_UNIX)
+            c.setblocking(False)
+            try:
+                c.connect(str(live_path))
+            except BlockingIOError:
+                pass
+            waiting.append(c)
+        with pytest.raises(ServerError, match="another server is listening there"):
+            _listen(live_path)
+        assert live_path.exists()
+        live.accept()[0].close()  # and it is still reachable
+    finally:
+        live.close()
+        for c in waiting:
+            c.close()
+
+
 def test_wire_refuses_inconsistent_headers():
     a, b = socket.socketpair()
     with a, b:

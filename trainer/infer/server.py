@@ -40,6 +40,27 @@ class Runner(Protocol):  # what the server needs of trainer.infer.runner.PolicyR
     def predict(self, obs: Observation) -> ActionChunk: ...
 
 
+def _claim_stale(path: Path) -> None:
+    """Remove the socket file at `path` only when nobody listens there. Only a refused connect means
+    that: a full backlog (a live, busy server), a permission error (another user's) or a timeout do
+    not, and removing a live server's socket would leave it running unreachable."""
+    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as probe:
+        probe.settimeout(1.0)
+        try:
+            probe.connect(str(path))
+        except ConnectionRefusedError:
+            path.unlink(missing_ok=True)  # left by a server that died: nobody answers there
+            return
+        except FileNotFoundError:
+            return  # gone meanwhile
+        except (BlockingIOError, TimeoutError):
+            pass  # its backlog is full: alive
+        except OSError as e:
+            raise ServerError(f"{path}: cannot tell whether a server listens there ({e.strerror or e}); "
+                              f"choose another --socket") from None
+    raise ServerError(f"{path}: another server is listening there (stop it, or choose another --socket)")
+
+
 def _listen(address: Address) -> socket.socket:
     if isinstance(address, int):
         sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
@@ -54,14 +75,7 @@ def _listen(address: Address) -> socket.socket:
         if path.exists() or path.is_symlink():
             if not stat.S_ISSOCK(path.lstat().st_mode):
                 raise ServerError(f"{path} exists and is not a socket (choose another --socket path)")
-            probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            try:
-                probe.connect(str(path))
-                raise ServerError(f"{path}: another server is listening there (stop it, or choose another --socket)")
-            except OSError:
-                path.unlink()  # left by a server that died: nobody answers there
-            finally:
-                probe.close()
+            _claim_stale(path)
         sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
         try:
             sock.bind(str(path))
