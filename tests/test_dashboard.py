@@ -442,4 +442,20 @@ def test_viewers_in_the_server_config(tmp_path):
 def test_the_dashboard_reads_where_the_pipeline_writes():
     from trainer.process import report, runner
 
-    assert (dashboard.WORK_DIR, dashboard.REPORT_DIR, dashboard.REPORT_PAGE) == (runner.WORK, runner.REPORT, report.PAGE)
+    assert (dashboard.REPORT_DIR, dashboard.REPORT_PAGE) == (runner.REPORT, report.PAGE)
+
+
+@pytest.mark.parametrize("mark", ["crashed", "damaged"])
+def test_an_episode_the_pipeline_could_not_process_shows_why(tmp_path, mark):
+    from trainer.process import cache_marks, runner
+    from trainer.process.episode import REJECTED, EpisodeOutcome
+
+    ep = episode_files(tmp_path / "rec" / "s", "rig1-20260101T000000Z-001")
+    with LiveServer(config_for(tmp_path / "store")) as server:
+        assert upload_episode(server.port, ep)["dexwild-episode-state"] == "stored"
+        why = f"processing {mark}: (ValueError: a test); tried again on the next run"
+        work = tmp_path / "store" / cache_marks.WORK / ProcessConfig().episode_fingerprint()
+        work.mkdir(parents=True)
+        runner._save(work, getattr(cache_marks, mark.upper()), EpisodeOutcome(ep.episode_id, REJECTED, [why]), {})
+        [line] = server.ingest.dashboard.gather().episodes
+    assert (line.episode_id, line.result, line.reasons) == (ep.episode_id, "rejected", [why])

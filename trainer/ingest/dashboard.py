@@ -36,11 +36,12 @@ from contract.names import UnsafeName, check_name, inside
 from trainer.ingest.config import ViewerEntry
 from trainer.ingest.dashboard_page import DashboardData, EpisodeLine, ErrorLine, Group, render
 from trainer.ingest.jobs import IngestDB, Job
+from trainer.process.cache_marks import NOT_FRESH, WORK
 from trainer.ingest.uploads import UploadTable
 
 # Where `dexwild process` writes (trainer/process/runner.py WORK, REPORT; report.py PAGE); not imported
 # from there, since that pulls the whole pipeline into the server; tests/test_dashboard.py checks they agree.
-WORK_DIR, REPORT_DIR, REPORT_PAGE = "work", "report", "report.html"
+REPORT_DIR, REPORT_PAGE = "report", "report.html"
 REPORT_URL = f"/{REPORT_DIR}/{REPORT_PAGE}"
 MAX_ERRORS = 20
 # No script may run on these pages: an escaping mistake then cannot become code.
@@ -152,8 +153,9 @@ class Dashboard:
             if st is None:
                 continue
             r = self._records.get(folder / f"{episode_id}.json", _record, st)
-            # "damaged": the runner's mark for a stored file whose bytes changed since import.
-            if r is not None and r.get("sha256") in (sha256, "damaged") and (best is None or st.st_mtime_ns > best[0]):
+            # Or a mark of the runner's: the file could not be processed (damaged, crashed); the record says why.
+            if r is not None and (r.get("sha256") == sha256 or r.get("sha256") in NOT_FRESH) and (
+                    best is None or st.st_mtime_ns > best[0]):
                 best = (st.st_mtime_ns, r)
         return best[1] if best else None
 
@@ -162,7 +164,7 @@ class Dashboard:
         folder instead of a lookup per episode."""
         out = []
         with contextlib.suppress(OSError):
-            for d in sorted(os.scandir(self.root / WORK_DIR), key=lambda d: d.name):
+            for d in sorted(os.scandir(self.root / WORK), key=lambda d: d.name):
                 if d.is_dir():
                     with contextlib.suppress(OSError):
                         out.append((Path(d.path), {e.name: e.stat() for e in os.scandir(d.path) if e.name.endswith(".json")}))

@@ -24,18 +24,17 @@ from contract.manifest import sha256_file
 from contract.names import inside
 from contract.reader import EpisodeReadError
 from trainer.process import fidelity
+from trainer.process.cache_marks import CRASHED, DAMAGED, WORK
 from trainer.process.config import ProcessConfig
 from trainer.process.dataset import Dataset, DatasetSummary, dataset_name, write_dataset
 from trainer.process.episode import KEPT, REJECTED, EpisodeOutcome, process_episode
 from trainer.store import RawEpisode, RawStore
 
 log = logging.getLogger(__name__)
-WORK, DATASETS, REPORT = "work", "datasets", "report"
+DATASETS, REPORT = "datasets", "report"
 # Bumped when what a cached record holds changes (2: truth figures with counts, <id>.truth.npz),
 # so a rerun reprocesses episodes cached by an older version instead of mixing record layouts.
 CACHE_VERSION = 2
-# Cached under these instead of the file's sha256: never fresh, so the next run processes them again.
-DAMAGED, CRASHED = "damaged", "crashed"
 TRUTH_SUFFIX = ".truth.npz"  # the truth at an episode's policy steps (fidelity.episode_truth)
 
 
