@@ -15,6 +15,7 @@ import sys
 import tempfile
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -115,6 +116,27 @@ def test_predict_gives_the_chunk_in_robot_units(runner, checkpoints, cotraining_
     ee0 = obs.ee_pose[-1]
     assert np.allclose(relative_actions(chunk.ee_pose, chunk.hand_joints, ee0, 1)[:, :3], chunk.relative[:, :3])
     assert np.allclose(chunk.hand_joints, chunk.relative[:, 9:])
+
+
+def test_images_are_squared_to_the_size_the_policy_was_trained_on(runner, checkpoints, cotraining_datasets, tmp_path):
+    buf = ReplayBuffer(cotraining_datasets["robot"])
+    ckpt = load_checkpoint(checkpoints["diffusion"])
+    assert ckpt["layout"]["image_size"] == buf.image_size == runner.layout.dataset_image_size == 224
+    # A policy trained on 160-px datasets (`process: image_size: 160`) is given 160-px squares, as its
+    # loader gave it: the frame is not resampled through 224 px first.
+    ckpt["layout"]["image_size"] = 160
+    torch.save(ckpt, tmp_path / "small.pt")
+    small = PolicyRunner.load(tmp_path / "small.pt")
+    obs = _observation(buf, _valid_step(buf), 1)
+    frames = {c: cv2.resize(img, (160, 160), interpolation=cv2.INTER_AREA) for c, img in obs.images.items()}
+    batch, _, _ = small.inputs(Observation(frames, obs.ee_pose, obs.timestamp))
+    crop = ckpt["config"]["data"]["augmentation"]["crop_ratio"]
+    cam = buf.cameras[0]
+    assert np.array_equal(batch["images"][0, 0].numpy(), eval_image(frames[cam], small.layout.image_size, crop))
+    ckpt["layout"]["image_size"] = "big"
+    torch.save(ckpt, tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="layout image_size 'big' is not a side in pixels"):
+        PolicyRunner.load(tmp_path / "bad.pt")
 
 
 def test_robot_resolution_images_are_cropped_and_resized(runner, cotraining_datasets):

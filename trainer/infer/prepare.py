@@ -17,7 +17,7 @@ from trainer.infer.chunk import Observation, ObservationError, split_poses
 from trainer.process.images import square
 from trainer.process.representation import build_state
 
-DATASET_IMAGE_SIZE = 224  # docs/FORMAT.md: the stored palm images are 224 x 224
+DATASET_IMAGE_SIZE = 224  # docs/FORMAT.md: the stored palm images' default size (a checkpoint says its own)
 MAX_SIDE = 4096  # pixels: a larger frame is a mistake (or an attack), not a palm camera
 MAX_POSES = 1024  # rows of EE pose history accepted (only the last history + To are used)
 
@@ -31,8 +31,9 @@ class Layout:
     history: int  # H: EE positions of past steps in each state row
     state_steps: int  # To: state rows per observation
     cameras: tuple[str, ...]
-    image_size: int
+    image_size: int  # the policy's input
     crop_ratio: float
+    dataset_image_size: int = DATASET_IMAGE_SIZE  # the side of the square palm images it was trained on
 
     @property
     def poses_needed(self) -> int:
@@ -80,7 +81,7 @@ def images_input(obs: Observation, layout: Layout) -> np.ndarray:
         raise ObservationError(f"images: {'; '.join(problems)} (the policy takes cameras {', '.join(layout.cameras)})")
     out = []
     for c in layout.cameras:
-        rgb = square_view(check_image(c, obs.images[c]))
+        rgb = square_view(check_image(c, obs.images[c]), layout.dataset_image_size)
         out.append(eval_image(rgb, layout.image_size, layout.crop_ratio))
     return np.stack(out)
 

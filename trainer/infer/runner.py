@@ -20,8 +20,10 @@ import torch
 
 from contract.manifest import sha256_file
 from trainer.data import DataError, Normalizer
+from trainer.data.augment import AugmentConfig
 from trainer.infer.chunk import ActionChunk, Observation, absolute_targets
-from trainer.infer.prepare import Layout, check_poses, check_timestamp, images_input, layouts, state_input
+from trainer.infer.prepare import (DATASET_IMAGE_SIZE, MAX_SIDE, Layout, check_poses, check_timestamp, images_input,
+                                   layouts, state_input)
 from trainer.policy import EncoderWeightsError, Policy, PolicyConfigError, build_policy
 from trainer.train.checkpoint import CheckpointError, latest_checkpoint, load_checkpoint
 
@@ -64,9 +66,13 @@ def _layout(ckpt: dict[str, Any], saved: dict[str, Any], policy: Policy, path: P
     fits.sort(key=lambda f: (f[1] not in LEAP_JOINTS, f[0]))
     n_sides, joints, history = fits[0]
     aug = ((ckpt.get("config") or {}).get("data") or {}).get("augmentation") or {}
-    crop = float(aug.get("crop_ratio", 1.0)) if aug.get("enabled", True) else 1.0
+    crop = float(aug.get("crop_ratio", AugmentConfig.crop_ratio)) if aug.get("enabled", True) else 1.0
+    stored = saved.get("image_size")  # checkpoints written before it was saved: the default size
+    if stored is not None and (not isinstance(stored, int) or not 16 <= stored <= MAX_SIDE):
+        raise CheckpointError(f"checkpoint {path}: layout image_size {stored!r} is not a side in pixels")
     return Layout(sides=n_sides, joints=joints, history=history, state_steps=s.state_steps,
-                  cameras=tuple(s.cameras), image_size=policy.config.encoder.image_size, crop_ratio=crop)
+                  cameras=tuple(s.cameras), image_size=policy.config.encoder.image_size, crop_ratio=crop,
+                  dataset_image_size=stored or DATASET_IMAGE_SIZE)
 
 
 DEFAULT_HZ = 30.0  # a checkpoint that does not say its datasets' policy_hz

@@ -203,10 +203,12 @@ def _train(config: TrainConfig, d: ddp.Dist, resume: bool, max_steps: int | None
     summary = TrainSummary(out=out, start_step=step, step=step,
                            last_checkpoint=ckpt_path if ckpt is not None else None)
 
-    # What inference needs of the data beside the widths: the hands, their joints and the step rate
-    # (of the robot dataset, whose units the policy answers in; the first one for human-only runs).
+    # What inference needs of the data beside the widths: the hands, their joints, the step rate and
+    # the stored images' size (of the robot dataset, whose units the policy answers in; the first one
+    # for human-only runs).
     rb = loader.dataset.buffers[robot_index if robot_index is not None else 0]
-    layout = {"sides": rb.sides, "joint_names": list(rb.attrs["joint_names"]), "policy_hz": float(rb.attrs["policy_hz"])}
+    layout = {"sides": rb.sides, "joint_names": list(rb.attrs["joint_names"]), "policy_hz": float(rb.attrs["policy_hz"]),
+              "image_size": rb.image_size}
 
     def checkpoint_state() -> dict[str, Any]:
         return {"model": policy.state_dict(), "ema": ema.state_dict() if ema is not None else None,
