@@ -10,7 +10,8 @@ import pytest
 
 from tests.conftest import REPO
 from tests.upload_helpers import upload_config as config
-from uploader.config import TokenError, UploadConfig, read_token
+from uploader.backoff import Backoff
+from uploader.config import TokenError, TokenFile, UploadConfig, read_token
 from yamlconfig import ConfigError, ConfigValueError, load_yaml_dataclass
 
 
@@ -43,6 +44,37 @@ def test_token_file_must_exist_hold_one_token_and_be_private(tmp_path):
     path.write_text("two tokens\n")
     with pytest.raises(TokenError, match="one token"):
         read_token(path)
+
+
+def test_the_token_file_is_read_again_only_when_it_changes_or_when_asked(tmp_path):
+    path = tmp_path / "token"
+    path.write_text("dw_first\n")
+    path.chmod(0o600)
+    tokens = TokenFile(path)
+    assert tokens.read() == "dw_first" and tokens.read_if_changed() is None
+    path.write_text("dw_second-one\n")  # another size: changed
+    assert tokens.read_if_changed() == "dw_second-one" and tokens.read_if_changed() is None
+    tokens.forget()
+    assert tokens.read_if_changed() == "dw_second-one"
+    path.write_text("two tokens now\n")
+    with pytest.raises(TokenError, match="one token"):
+        tokens.read_if_changed()
+    path.unlink()
+    assert tokens.read_if_changed() is None  # cannot be looked at: unchanged, the token in use stays
+
+
+def test_backoff_doubles_with_jitter_up_to_its_cap_and_honours_retry_after():
+    b = Backoff(base_s=1.0, max_s=8.0)
+    assert b.wait_s() == 0.0
+    for n, cap in enumerate((1, 2, 4, 8, 8, 8), start=1):
+        delay = b.failed()
+        assert cap / 2 <= delay <= cap, (n, delay)  # "equal jitter": in [cap/2, cap]
+        assert 0 < b.wait_s() <= delay
+    assert b.failed(retry_after_s=30.0) == 30.0  # the server's Retry-After wins when longer
+    b.succeeded()
+    assert b.failed() <= 1.0  # a success starts the doubling again
+    b.clear()
+    assert b.wait_s() == 0.0
 
 
 def test_upload_command_without_upload_section_is_one_line(tmp_path):

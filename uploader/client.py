@@ -1,7 +1,8 @@
 """The uploader: one worker thread that ships the queue's episodes and waits for the server's word.
 
-Per episode: the manifest, then the MCAP (tus, resumable), then `GET /episodes/<id>` until the server
-says `stored` with our sha256; only then is it verified. Rejected -> sent again from zero (counted);
+Per episode: the manifest, then the MCAP (tus, resumable), then the server's word that it is `stored`
+with our sha256, in the last PATCH's answer or else from `GET /episodes/<id>` (asked until it comes);
+only then is it verified. Rejected -> sent again from zero (counted);
 trashed after something was sent -> `DELETE /episodes/<id>`. A network or server error stops all
 requests for a backoff (exponential, jittered), not just this episode's: on a dead Wi-Fi every
 episode would fail the same way. A refused token stops everything until the token file changes or
@@ -16,12 +17,9 @@ from __future__ import annotations
 
 import hashlib
 import logging
-import os
-import random
 import sqlite3
 import threading
 import time
-from collections import deque
 from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
@@ -30,11 +28,13 @@ from contract.manifest import ManifestError, sha256_file
 from contract.names import UnsafeName
 from recorder.lock import DataRootBusy, DataRootLock
 from uploader import local
-from uploader.config import TokenError, UploadConfig, read_token
+from uploader.backoff import Backoff
+from uploader.config import TokenError, TokenFile, UploadConfig
 from uploader.queue import (DELETE_QUEUED, DELETED_SENT, FAILED, QUEUED, UPLOADING, VERIFIED, VERIFYING, QueueEntry,
                             UploadQueue)
 from uploader.status import NOT_CONFIRMED, EpisodeView, UploadState, snapshot
 from uploader.errors import AUTH, CHECKSUM, GONE, SERVER, Interrupted, TusError
+from uploader.progress import Progress
 from uploader.source import Source, TokenBucket
 from uploader.tus import EpisodeWord, TusClient
 
@@ -67,15 +67,12 @@ class Uploader:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._client: TusClient | None = None
-        self._token_stamp: tuple[float, int] | None = None
+        self._token = TokenFile(config.token_file)
         self._user_paused = False
         self._blocked = ""
-        self._failures = 0  # consecutive transient errors, for the backoff
-        self._resume_at = 0.0  # monotonic time before which no request goes out
+        self._backoff = Backoff(config.backoff_base_s, config.backoff_max_s)
         self._last_error = ""
-        self._current = ""
-        self._current_done = 0
-        self._samples: deque[tuple[float, int]] = deque(maxlen=64)
+        self._progress = Progress()
         self._rescan = True
         self._scanning = False
         self._next_scan = 0.0
@@ -96,7 +93,7 @@ class Uploader:
         except DataRootBusy as e:
             raise UploaderBusy(f"not uploading: {e}") from None
         try:
-            token = self._read_token()
+            token = self._token.read()
             self.queue = UploadQueue(self.root)
         except BaseException:
             self._file_lock.release()
@@ -131,12 +128,11 @@ class Uploader:
 
     def retry_now(self) -> None:
         """Failed episodes back to the queue, the backoff cut short, the token read again."""
+        self._backoff.clear()
         with self._lock:
-            self._resume_at = 0.0
-            self._failures = 0
             self._blocked = ""
             self._rescan = True
-            self._token_stamp = None  # re-read
+        self._token.forget()  # read again
         if self.queue is not None:
             self.queue.retry_failed()
         self._wake.set()
@@ -175,9 +171,9 @@ class Uploader:
         if rows is None and self._final is not None:
             return replace(self._final, running=False, current="", rate_bps=0.0)
         rows = rows or []
+        current, current_done, rate = self._progress.view()
+        retry_in = self._backoff.wait_s()
         with self._lock:
-            current, current_done, rate = self._current, self._current_done, self._rate()
-            retry_in = max(0.0, self._resume_at - time.monotonic())
             blocked, last_error, problems = self._blocked, self._last_error, self._problems
         return snapshot(self.root, rows, running=self._thread is not None and self._thread.is_alive(),
                         paused="paused" if self._user_paused else ("recording" if self._is_recording() else ""),
@@ -193,23 +189,15 @@ class Uploader:
                          chunk_bytes=c.chunk_bytes, limiter=limiter, ca_file=c.ca_file,
                          chunk_checksum=c.chunk_checksum)
 
-    def _read_token(self) -> str:
-        path = self.config.token_file
-        token = read_token(path)
-        st = os.stat(path)
-        self._token_stamp = (st.st_mtime, st.st_size)
-        return token
-
     def _token_changed(self) -> bool:
         """Re-read the token when its file changed (or retry_now asked); True when a new one is in use."""
         try:
-            st = os.stat(self.config.token_file)
-            if self._token_stamp == (st.st_mtime, st.st_size):
-                return False
-            token = self._read_token()
-        except (OSError, TokenError) as e:
+            token = self._token.read_if_changed()
+        except TokenError as e:
             with self._lock:
-                self._blocked = str(e) if isinstance(e, TokenError) else self._blocked
+                self._blocked = str(e)
+            return False
+        if token is None:
             return False
         self._client.token = token
         return True
@@ -250,8 +238,8 @@ class Uploader:
             self.queue.retry_failed(only_error=TOKEN_REFUSED)
         if self._user_paused or self._is_recording():
             return 0.5
-        if now < self._resume_at:
-            return min(self._resume_at - now, 1.0)
+        if (wait := self._backoff.wait_s()) > 0:
+            return min(wait, 1.0)
         if self._token_changed():
             log.info("token file changed; using the new token")
         if self._deletions() or self._poll_verifications():
@@ -288,14 +276,9 @@ class Uploader:
     # -- errors ------------------------------------------------------------------------------------
 
     def _transient(self, entry: QueueEntry | None, message: str, retry_after_s: float | None = None) -> None:
-        """Back off every request: base * 2^(n-1), capped, times a random factor in [0.5, 1]
-        ("equal jitter": a fleet of devices coming back from the same outage spreads out)."""
-        c = self.config
+        """Back off every request (uploader/backoff.py)."""
+        delay = self._backoff.failed(retry_after_s)
         with self._lock:
-            self._failures += 1
-            cap = min(c.backoff_max_s, c.backoff_base_s * 2 ** min(self._failures - 1, 30))
-            delay = max(cap * random.uniform(0.5, 1.0), retry_after_s or 0.0)
-            self._resume_at = time.monotonic() + delay
             self._last_error = message
         if entry is not None:
             self.queue.failed_attempt(entry.episode_id, message, time.time() + delay)
@@ -319,8 +302,7 @@ class Uploader:
         self.queue.failed_attempt(entry.episode_id, message, state=FAILED)
 
     def _succeeded(self) -> None:
-        with self._lock:
-            self._failures = 0
+        self._backoff.succeeded()
 
     # -- one episode -------------------------------------------------------------------------------
 
@@ -341,9 +323,7 @@ class Uploader:
         self.queue.update(entry.episode_id, state=UPLOADING, next_attempt_unix=0)
         base = {"episode_id": entry.episode_id, "collector": entry.collector, "location": entry.location,
                 "task": entry.task}
-        with self._lock:
-            self._current, self._current_done = entry.episode_id, entry.bytes_confirmed
-            self._samples.clear()
+        self._progress.begin(entry.episode_id, entry.bytes_confirmed)
         try:
             meta = base | {"role": "manifest", "sha256": hashlib.sha256(manifest_bytes).hexdigest(),
                            "filename": entry.manifest_name}
@@ -362,8 +342,7 @@ class Uploader:
         except TusError as e:
             self._handle(entry, e)
         finally:
-            with self._lock:
-                self._current = ""
+            self._progress.end()
 
     def _send_file(self, entry: QueueEntry, url_field: str, source: Source, length: int, meta: dict[str, str],
                    before: int) -> EpisodeWord | None:
@@ -372,9 +351,7 @@ class Uploader:
         url = getattr(self.queue.get(entry.episode_id), url_field)
 
         def sent(position: int) -> None:  # within a chunk: for the bar and the rate, not the queue
-            with self._lock:
-                self._current_done = before + position
-                self._samples.append((time.monotonic(), before + position))
+            self._progress.sent(before + position)
 
         def progress(offset: int) -> None:  # confirmed by the server: the queue too
             sent(offset)
@@ -397,12 +374,6 @@ class Uploader:
                 self.queue.update(entry.episode_id, **{url_field: None})  # expired there: a new one
                 url = None
         raise TusError("the server keeps losing the upload (gone three times)", SERVER)
-
-    def _rate(self) -> float:
-        s = [x for x in self._samples if x[0] >= time.monotonic() - 10.0]
-        if len(s) < 2 or s[-1][0] <= s[0][0]:
-            return 0.0
-        return (s[-1][1] - s[0][1]) / (s[-1][0] - s[0][0])
 
     # -- verification and deletion -----------------------------------------------------------------
 

@@ -134,3 +134,34 @@ def read_token(path: Path) -> str:
     if len(token) > 4096 or any(c.isspace() or not c.isprintable() for c in token):
         raise TokenError(f"token file {path} does not hold one token (one line of printable characters, no spaces)")
     return token
+
+
+class TokenFile:
+    """The device token's file, read again when it changes (its mtime or size) or when asked."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._stamp: tuple[float, int] | None = None
+
+    def read(self) -> str:
+        """The token now (TokenError: one line)."""
+        token = read_token(self.path)
+        try:
+            st = os.stat(self.path)
+        except OSError as e:  # gone just after it was read
+            raise TokenError(f"token file {self.path}: cannot read it ({e.strerror or e})") from None
+        self._stamp = (st.st_mtime, st.st_size)
+        return token
+
+    def read_if_changed(self) -> str | None:
+        """The token when the file changed since the last read (or forget()), else None; TokenError
+        when the changed file cannot be used. A file that cannot be looked at counts as unchanged."""
+        try:
+            st = os.stat(self.path)
+        except OSError:
+            return None
+        return None if self._stamp == (st.st_mtime, st.st_size) else self.read()
+
+    def forget(self) -> None:
+        """Read it again at the next read_if_changed()."""
+        self._stamp = None
