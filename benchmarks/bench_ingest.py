@@ -211,6 +211,17 @@ def make_episode(folder: Path, episode_id: str, size: int, seed: int) -> tuple[P
     return path, manifest_path(path), sha
 
 
+def sha256_alone(paths: list[Path]) -> str:
+    """What the verification's sha256 costs on this CPU by itself (the files are in the page cache)."""
+    c0, t0, n = time.process_time(), time.perf_counter(), 0
+    for path in paths:
+        with open(path, "rb") as f:
+            hashlib.file_digest(f, "sha256")
+        n += path.stat().st_size
+    cpu, wall = time.process_time() - c0, time.perf_counter() - t0
+    return f"sha256 alone of these {n / 1e9:.2f} GB: {n / wall / 1e9:.2f} GB/s, {cpu / (n / 1e9):.2f} CPU-s/GB"
+
+
 def sha_of(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
@@ -396,6 +407,7 @@ def main() -> None:
         print(f"episodes: {args.episodes} x {args.episode_mb:g} MB ({gb:.2f} GB) + one of {args.big_mb:g} MB, "
               f"made in {time.perf_counter() - t:.1f} s; chunk {args.chunk_mb:g} MB; parser {args.http}; "
               f"{os.cpu_count()} cores")
+        print(sha256_alone([e[0] for e in episodes]))
         server = ServerProcess(root / "store", args.http).start()
         try:
             rounds: list[dict[str, Tally]] = []
