@@ -6,6 +6,7 @@ from __future__ import annotations
 import hashlib
 import os
 import signal
+import threading
 
 import pytest
 
@@ -51,6 +52,7 @@ def test_a_gap_a_wrong_length_or_bytes_not_in_the_file_give_no_digest(worker, tm
     worker.feed(KEY, path, 0, 5000)  # past the end of the file: a short read
     assert worker.digest(KEY, 5000) is None
     assert not worker.feed("f" * 32, path, 100, 100)  # a key must start at byte 0
+    assert not worker.feed("e" * 32, tmp_path / "a\nF x 0 1 /etc/passwd", 0, 10)  # a path cannot add a command
 
 
 def test_restore_goes_back_to_the_last_snapshot(worker, tmp_path):
@@ -79,6 +81,45 @@ def test_a_killed_child_loses_its_keys_and_a_new_one_takes_the_next_upload(worke
     other = "f" * 32
     assert worker.feed(other, path, 0, 10_000)  # a fresh child
     assert worker.digest(other, 10_000) == hashlib.sha256(data).hexdigest()
+
+
+def test_forget_does_not_wait_for_a_busy_sender(worker, tmp_path):
+    path = tmp_path / "a.bin"
+    path.write_bytes(b"x" * 100)
+    assert worker.feed(KEY, path, 0, 100)
+    with worker._send_lock:  # another thread in the middle of sending (a full pipe, say)
+        done = threading.Event()
+        threading.Thread(target=lambda: (worker.forget(KEY), done.set()), daemon=True).start()
+        assert done.wait(10), "forget() waited for the sender"
+    assert worker.digest(KEY, 100) is None  # forgotten all the same
+
+
+def test_a_writer_that_never_ended_cannot_lend_its_bytes_to_the_next(tmp_path):
+    """A chunk written and then abandoned (neither committed nor cut back), and the same range sent
+    again with other bytes: the digest must be of the bytes in the file."""
+    from tests.upload_helpers import episode_files, metadata
+    from trainer.ingest.uploads import ChunkWriter, UploadInfo, UploadTable
+
+    ep = episode_files(tmp_path / "rec" / "s", "rig1-20260101T000000Z-001")
+    good = ep.mcap.read_bytes()
+    table = UploadTable(tmp_path / "store")
+    try:
+        up = table.create(UploadInfo.from_request(table.new_id(), len(good), metadata(ep, "mcap"), "rig-1"))
+        first = ChunkWriter(up, None, table.hashes)
+        damaged = bytearray(good)
+        damaged[100] ^= 1
+        first.write([bytes(damaged)])
+        first.close()  # abandoned: no commit, no rollback
+        barrier = tmp_path / "barrier.bin"  # the child answers in order: once this is answered, it
+        barrier.write_bytes(b"b")  # has read the damaged bytes, before they are overwritten below
+        assert table.hashes.feed("b" * 32, barrier, 0, 1) and table.hashes.digest("b" * 32, 1)
+        again = ChunkWriter(up, None, table.hashes)
+        again.write([good])
+        again.commit()
+        again.close()
+        assert table.sha256(up) == hashlib.sha256(good).hexdigest()
+    finally:
+        table.close()
 
 
 def test_after_close_nothing_is_hashed(tmp_path):

@@ -38,20 +38,27 @@ ANSWER_TIMEOUT_S = 300.0  # a digest waits for every range fed before it (GBs at
 
 class HashWorker:
     """The parent's side: one child process for all uploads of a server, started on first use.
-    Thread-safe; feed() may block when the child is far behind (the pipe is full): back-pressure on
-    the writer thread, never on the event loop, which does not call it."""
+    Thread-safe. feed(), snapshot(), restore() and digest() may block when the child is far behind
+    (its pipe is full): back-pressure on the writer threads that call them. forget() never blocks,
+    as the event loop calls it (removing an expired upload): the key is dropped at once and the
+    child told with the next line sent."""
 
     def __init__(self) -> None:
         self._proc: subprocess.Popen | None = None
         self._keys: set[str] = set()  # keys the current child holds from byte 0
         self._send_lock = threading.Lock()
         self._ask_lock = threading.Lock()
+        self._forgotten: list[str] = []  # keys to drop, under _forget_lock
+        self._forget_lock = threading.Lock()
         self._closed = False
 
     def feed(self, key: str, path: Path, offset: int, length: int) -> bool:
         """Bytes [offset, offset + length) of `path` were written and come next for `key`. False when
         the child cannot give this key's digest any more (the caller then reads the file back)."""
+        if "\n" in str(path):  # a line of its own would break the protocol: read back instead
+            return False
         with self._send_lock:
+            self._drop_forgotten()
             if offset == 0:
                 if not self._alive() and not self._start():
                     return False
@@ -63,29 +70,42 @@ class HashWorker:
     def snapshot(self, key: str) -> None:
         """What was fed so far is committed: `restore` comes back here."""
         with self._send_lock:
+            self._drop_forgotten()
             if key in self._keys:
                 self._send(f"S {key}\n")
 
     def restore(self, key: str) -> bool:
         """Go back to the last snapshot (or byte 0); False when the key is lost."""
         with self._send_lock:
+            self._drop_forgotten()
             return key in self._keys and self._send(f"R {key}\n")
 
     def forget(self, key: str) -> None:
-        with self._send_lock:
-            if key in self._keys:
-                self._keys.discard(key)
-                self._send(f"X {key}\n")
+        """The key is done with (its upload removed, or a cut the child cannot follow). Never blocks."""
+        with self._forget_lock:
+            self._forgotten.append(key)
+        if self._send_lock.acquire(blocking=False):  # tell the child now when nobody is sending
+            try:
+                self._drop_forgotten()
+            finally:
+                self._send_lock.release()
 
     def digest(self, key: str, length: int) -> str | None:
         """The sha256 (hex) of the key's `length` bytes, or None when the child cannot vouch for them."""
         with self._ask_lock:
             with self._send_lock:
+                self._drop_forgotten()
                 if key not in self._keys or not self._send(f"D {key} {length}\n"):
                     return None
                 self._keys.discard(key)
                 proc = self._proc
-            answer = self._read_line(proc)
+                # Our own handle on the answer pipe: another thread may stop this child (and its fd
+                # number be reused) while we wait; a dead child's pipe just ends.
+                answer_fd = os.dup(proc.stdout.fileno())  # type: ignore[union-attr]
+            try:
+                answer = self._read_line(proc, answer_fd)
+            finally:
+                os.close(answer_fd)
         parts = answer.split()
         if len(parts) != 2 or parts[0] != key or parts[1] == "-":
             return None
@@ -114,6 +134,16 @@ class HashWorker:
             return False
         return True
 
+    def _drop_forgotten(self) -> None:
+        """Under _send_lock: the keys forget() was given leave the set, and the child is told."""
+        with self._forget_lock:
+            keys, self._forgotten = self._forgotten, []
+        for key in keys:
+            if key in self._keys:
+                self._keys.discard(key)
+                if self._proc is not None:
+                    self._send(f"X {key}\n")
+
     def _stop(self) -> None:
         proc, self._proc = self._proc, None
         self._keys.clear()
@@ -139,19 +169,18 @@ class HashWorker:
             self._stop()
             return False
 
-    def _read_line(self, proc: subprocess.Popen | None) -> str:
-        """One answer line from `proc` (under _ask_lock), or '' when it does not come in time."""
-        if proc is None:
-            return ""
-        fd, out = proc.stdout.fileno(), b""
+    def _read_line(self, proc: subprocess.Popen, fd: int) -> str:
+        """One answer line of `proc` from `fd` (under _ask_lock), or '' when it does not come in time."""
+        poller = select.poll()  # not select(): it cannot watch fds >= 1024
+        poller.register(fd, select.POLLIN)
+        out = b""
         try:
             while not out.endswith(b"\n"):
-                ready, _, _ = select.select([fd], [], [], ANSWER_TIMEOUT_S)
-                piece = os.read(fd, 256) if ready else b""
+                piece = os.read(fd, 256) if poller.poll(ANSWER_TIMEOUT_S * 1000) else b""
                 if not piece:
                     raise OSError("no answer")
                 out += piece
-        except (OSError, ValueError):
+        except OSError:
             log.warning("the hashing process did not answer; it is restarted")
             with self._send_lock:
                 if self._proc is proc:

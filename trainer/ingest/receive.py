@@ -71,6 +71,7 @@ async def receive(request: Request, upload: Upload, checksum: tuple[str, bytes] 
     task = asyncio.ensure_future(_pump(request, upload, writer, pump, config, pool))
     ended = ""  # why the body ended early: disconnected | idle | stopped | too long | write error
     error: OSError | None = None
+    finishing = False  # _finish is handed to a thread: a cancellation meanwhile must not run it again
     try:
         tick = min(1.0, config.body_idle_timeout_s / 4)
         while not task.done():
@@ -93,13 +94,15 @@ async def receive(request: Request, upload: Upload, checksum: tuple[str, bytes] 
                 ended = "too long"
             except OSError as e:
                 ended, error = "write error", e
+        finishing = True
         return await in_thread(pool, _finish, upload, writer, pump, ended, error, config)
-    except asyncio.CancelledError:  # the server is shutting down: keep what is durable
-        if not task.done():
-            task.cancel()
-        with contextlib.suppress(BaseException):
-            await asyncio.wait({task})
-        _finish(upload, writer, pump, "shutdown", None, config)
+    except BaseException:  # the server shutting down (or a bug): keep what is durable, close the file
+        if not finishing:
+            if not task.done():
+                task.cancel()
+            with contextlib.suppress(BaseException):
+                await asyncio.wait({task})
+            _finish(upload, writer, pump, "shutdown", None, config)
         raise
 
 

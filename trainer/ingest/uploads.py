@@ -149,6 +149,10 @@ class ChunkWriter:
         self.pos = self.start
         self.checksum = checksum
         self._chunk_hash = hashlib.new(checksum[0]) if checksum else None
+        if upload.hashed is not None and upload.hashed != upload.durable_offset:
+            # An earlier writer fed bytes and ended neither committed nor cut back (it never got to
+            # its end): what the worker hashed may not be what the file will hold.
+            self._forget_hash()
         if checksum:  # announced durably before the first unverified byte lands (see module doc)
             write_atomic(upload.pending_path, str(self.start))
         self.failed: OSError | None = None
