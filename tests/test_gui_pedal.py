@@ -131,7 +131,8 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
             time.sleep(0.05)
         if rig.windows(CLOSE_TITLE):
             break
-    rig.wait(lambda: bool(rig.windows(CLOSE_TITLE)), "the close question", timeout=1.0)
+    rig.wait(lambda: bool(rig.windows(CLOSE_TITLE)),
+             f"the close question (windows on the screen: {w.viewable_names(rig)})", timeout=1.0)
     rig.shot("close-question")
     assert rig.status()["state"] == "recording" and rig.windows(TITLE) == [window]
 

@@ -28,7 +28,9 @@ from typing import Any, Literal, NoReturn, TypeVar, Union
 import yaml
 from yaml.nodes import MappingNode, Node, ScalarNode, SequenceNode
 
-__all__ = ["ConfigError", "ConfigValueError", "field_line", "load_yaml_dataclass"]
+from yamlconfig.errors import ConfigError, ConfigValueError, one_line
+
+__all__ = ["field_line", "load_yaml_dataclass"]
 
 T = TypeVar("T")
 
@@ -39,44 +41,6 @@ _NULL_TAG = "tag:yaml.org,2002:null"
 _DISCRIMINATOR = "kind"
 # One step of a field path: `name`, `[3]` or `['odd key']`.
 _PATH_STEP = re.compile(r"([A-Za-z_][A-Za-z0-9_]*)|\[(\d+)\]|\['([^']*)'\]")
-
-
-def _one_line(text: str) -> str:
-    return re.sub(r"\s*\n\s*", " ", text).strip()
-
-
-class ConfigError(Exception):
-    """A config file is unusable; str() is one line: ``<file>:<line>: <field.path>: <problem>``.
-
-    `line` is None when there is no line to point at (missing file); `field` is None for problems
-    that belong to no field (syntax errors, empty file).
-    """
-
-    def __init__(self, file: str, line: int | None, field: str | None, problem: str) -> None:
-        self.file = file
-        self.line = line
-        self.field = field
-        self.problem = _one_line(problem)
-        super().__init__(file, line, field, self.problem)  # all four in args, so it pickles
-
-    def __str__(self) -> str:
-        parts = [self.file if self.line is None else f"{self.file}:{self.line}"]
-        if self.field:
-            parts.append(self.field)
-        parts.append(self.problem)
-        return ": ".join(parts)
-
-
-class ConfigValueError(Exception):
-    """Raised by a dataclass's `validate()`: `field` is a path relative to that instance."""
-
-    def __init__(self, field: str, message: str) -> None:
-        self.field = field
-        self.message = message
-        super().__init__(field, message)
-
-    def __str__(self) -> str:
-        return f"{self.field}: {self.message}"
 
 
 class _Fail(Exception):
@@ -271,7 +235,7 @@ class _Converter:
         try:
             return _scalar_value(self.loader, node)
         except (yaml.YAMLError, ValueError) as e:  # e.g. an impossible date, an unknown !tag
-            self._fail(node, path, _one_line(getattr(e, "problem", None) or str(e)))
+            self._fail(node, path, one_line(getattr(e, "problem", None) or str(e)))
 
     def _scalar(self, tp: Any, node: Node, path: str) -> Any:
         if not isinstance(node, ScalarNode):
@@ -431,7 +395,7 @@ class _Converter:
             self._fail(self._locate(typing.cast(MappingNode, node), e.field), _join(path, e.field),
                        e.message)
         except (TypeError, ValueError) as e:
-            self._fail(node, path, _one_line(str(e)))
+            self._fail(node, path, one_line(str(e)))
         self.built.append((instance, typing.cast(MappingNode, node), path))
         return instance
 
