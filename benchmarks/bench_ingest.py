@@ -287,7 +287,9 @@ def tus_episode(client, episode, tag: str) -> int:
             length = source.size()
             meta = {"episode_id": episode_id, "role": role, "sha256": digest, "filename": path.name,
                     "collector": "bench", "location": "loopback", "task": "upload"}
-            word = client.upload(client.create(length, meta).url, source, length, new=True)
+            # As the uploader does: the manifest's bytes go with its POST (creation-with-upload).
+            created = client.create(length, meta, source if role == "manifest" else None)
+            word = created.word if created.offset == length else client.upload(created.url, source, length, new=True)
         total += length
     if word is None or word.state != "stored" or word.sha256 != sha:
         assert (client.episode(episode_id) or {}).get("state") == "stored", episode_id

@@ -60,6 +60,7 @@ function up(job) {
   return new Promise((resolve, reject) => {
     const u = new tus.Upload(fs.readFileSync(job.path), {endpoint, metadata: job.metadata, chunkSize: 100000,
       headers: {Authorization: 'Bearer ' + token}, retryDelays: [0, 100, 500],
+      uploadDataDuringCreation: job.during_creation,
       onError: reject, onSuccess: () => resolve(u.url)});
     u.start();
   });
@@ -69,11 +70,13 @@ function up(job) {
 """
 
 
-def test_tus_js_client_uploads_an_episode_that_is_stored_intact(server, tmp_path, tus_js):
+@pytest.mark.parametrize("during_creation", [False, True], ids=["patch-only", "creation-with-upload"])
+def test_tus_js_client_uploads_an_episode_that_is_stored_intact(server, tmp_path, tus_js, during_creation):
     ep = make_episode(tmp_path / "rec", "rig1-20260101T000000Z-012", size=500_000)
     script = tus_js / "upload.js"
     script.write_text(JS_UPLOAD, encoding="utf-8")
-    jobs = [{"path": str(f), "metadata": labels(ep, role)} for role, f in (("manifest", ep.json), ("mcap", ep.mcap))]
+    jobs = [{"path": str(f), "metadata": labels(ep, role), "during_creation": during_creation}
+            for role, f in (("manifest", ep.json), ("mcap", ep.mcap))]
     r = subprocess.run(["node", str(script), f"http://127.0.0.1:{server.port}/files/", TOKEN, json.dumps(jobs)],
                        cwd=tus_js, capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr

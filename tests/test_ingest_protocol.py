@@ -3,6 +3,7 @@ by our minimal client (tests/upload_helpers.py): real episode files, real socket
 and `ep` are in tests/upload_fixtures.py."""
 from __future__ import annotations
 
+import base64
 import hashlib
 import json
 
@@ -23,7 +24,8 @@ def test_options_needs_no_token_and_advertises_the_extensions(server):
     status, h, _ = call(server.port, "OPTIONS", "/files/", token=None, headers={"Tus-Resumable": ""})
     assert status == 204
     assert h["tus-resumable"] == "1.0.0" and h["tus-version"] == "1.0.0"
-    assert set(h["tus-extension"].split(",")) == {"creation", "termination", "expiration", "checksum"}
+    assert set(h["tus-extension"].split(",")) == {"creation", "creation-with-upload", "termination", "expiration",
+                                                  "checksum"}
     assert "sha256" in h["tus-checksum-algorithm"].split(",") and int(h["tus-max-size"]) > 0
 
 
@@ -44,6 +46,37 @@ def test_an_episode_uploaded_is_stored_byte_identical_and_a_job_is_queued(server
     assert list((store / "uploads").iterdir()) == []  # nothing left behind
     # The job table is what processing takes: claim moves the job to running, once.
     assert server.ingest.db.claim().job_id == job.job_id and server.ingest.db.claim() is None
+
+
+def test_creation_with_upload_takes_the_first_bytes_with_the_post(server, ep, tmp_path):
+    def post(role: str, data: bytes, headers: dict | None = None, length: int | None = None):
+        f = ep.json if role == "manifest" else ep.mcap
+        h = {"Upload-Length": str(f.stat().st_size if length is None else length), "Upload-Metadata": metadata(ep, role),
+             "Content-Type": "application/offset+octet-stream"} | (headers or {})
+        return call(server.port, "POST", "/files/", data, h)
+
+    manifest, mcap = ep.json.read_bytes(), ep.mcap.read_bytes()
+    status, h, body = post("manifest", manifest)  # the whole file with its creation
+    assert status == 201 and h["upload-offset"] == str(len(manifest)) and h["dexwild-episode-state"] == "pending", body
+    # Part of a file, with a wrong checksum: the upload exists, nothing of the body counts, and the
+    # answer says where to go on.
+    wrong = "sha256 " + base64.b64encode(hashlib.sha256(b"other").digest()).decode()
+    status, h, _ = post("mcap", mcap[:70_000], {"Upload-Checksum": wrong})
+    assert status == 460 and h["upload-offset"] == "0" and h["location"].startswith("/files/")
+    status, h, _ = post("mcap", mcap[:70_000])  # a right one this time
+    assert status == 201 and h["upload-offset"] == "70000"
+    assert resume(server.port, h["location"], mcap)["dexwild-episode-state"] == "stored"
+    assert raw_files(tmp_path / "store")[0].read_bytes() == mcap
+    # Refused before anything is created: a body past the length, or not declared as upload bytes.
+    other = make_episode(tmp_path / "rec2", "rig1-20260101T000000Z-077")
+    n_uploads = len(server.ingest.uploads.all())
+    status, _, body = call(server.port, "POST", "/files/", b"x" * 10, {
+        "Upload-Length": "5", "Upload-Metadata": metadata(other, "manifest"),
+        "Content-Type": "application/offset+octet-stream"})
+    assert status == 400 and b"would pass Upload-Length 5" in body
+    status, _, _ = call(server.port, "POST", "/files/", b"{}", {
+        "Upload-Length": "2", "Upload-Metadata": metadata(other, "manifest"), "Content-Type": "application/json"})
+    assert status == 415 and len(server.ingest.uploads.all()) == n_uploads
 
 
 def test_head_reports_the_durable_offset_and_the_upload_expires(server, ep):

@@ -36,6 +36,8 @@ def test_several_episodes_uploaded_verified_byte_identical(tmp_path, server, pro
     assert proxy.created() == [(eid, r) for eid in ids for r in ("manifest", "mcap")]  # in order, manifest first
     assert b"HEAD /files/" not in proxy.seen  # an upload created just now holds nothing: no HEAD before its PATCH
     assert b"GET /episodes/" not in proxy.seen  # the last PATCH's answer said stored, with the sha256
+    chunks = sum(-(-(root / SESSION / f"{eid}.mcap").stat().st_size // 2**20) for eid in ids)  # chunk_mib: 1
+    assert bytes(proxy.seen).count(b"PATCH /files/") == chunks  # the MCAPs' only: each manifest went with its POST
     assert all((root / SESSION / f"{eid}.mcap").exists() for eid in ids)  # disk not short: kept
     sent = proxy.sent
     run(Uploader(root, config(tmp_path, proxy.url)))  # again: nothing is sent twice

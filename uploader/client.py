@@ -360,11 +360,19 @@ class Uploader:
         for _ in range(3):
             new = url is None or not self._client.owns(url)  # a changed server_url: old URLs are not its
             if new:
-                created = self._client.create(length, meta)
+                # A small file in memory (the manifest) goes with the POST where the server takes it.
+                created = self._client.create(length, meta, source if source.data is not None else None)
                 if created.already_stored:
                     return EpisodeWord("stored")
                 url = created.url
-                self.queue.update(entry.episode_id, **{url_field: url})  # durable before any byte goes
+                # Durable before the rest goes (a kill just before, after a POST with a body, leaves
+                # the server an upload nobody resumes: it expires there).
+                self.queue.update(entry.episode_id, **{url_field: url})
+                if created.offset:
+                    progress(created.offset)
+                if created.offset == length:
+                    return created.word
+                new = created.offset == 0  # a body cut short: the server says how much it kept
             try:
                 return self._client.upload(url, source, length, progress, self._keep_going, self._pause_now, sent,
                                            new=new)

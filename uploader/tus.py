@@ -56,6 +56,8 @@ MAX_CHECKSUM_RETRIES = 5  # the same chunk refused this often in a row: the file
 class Created:
     url: str | None  # None when the server says it already stores this episode (no upload needed)
     already_stored: bool = False
+    offset: int = 0  # bytes the server holds already (creation-with-upload: those sent with the POST)
+    word: EpisodeWord | None = None  # with the POST's body completing the upload: the server's word
 
 
 @dataclass(frozen=True)
@@ -131,6 +133,7 @@ class TusClient:
         self._origin = self._origin_of(self.base)
         self._conn: http.client.HTTPConnection | None = None
         self._checksum: bool | None = None  # learnt from OPTIONS
+        self._with_upload: bool | None = None  # ... and whether a POST may carry the first bytes
         # Learnt from OPTIONS: whether the server answers GET /episodes/<id> (ours does; tusd does not).
         self.confirms_episodes: bool | None = None
 
@@ -281,6 +284,7 @@ class TusClient:
         algorithms = {a.strip().lower() for a in headers.get("tus-checksum-algorithm", "").split(",")}
         self._checksum = self.chunk_checksum and "checksum" in extensions and "sha256" in algorithms
         self.confirms_episodes = headers.get("dexwild-episodes", "").strip() == "1"
+        self._with_upload = "creation-with-upload" in extensions
         return headers
 
     @property
@@ -289,11 +293,28 @@ class TusClient:
             self.options()
         return bool(self._checksum)
 
-    def create(self, length: int, metadata: dict[str, str]) -> Created:
+    @property
+    def with_upload(self) -> bool:
+        """Whether the server takes an upload's first bytes with the POST that creates it."""
+        if self._with_upload is None:
+            self.options()
+        return bool(self._with_upload)
+
+    def create(self, length: int, metadata: dict[str, str], source: Source | None = None) -> Created:
         """POST /files/: a new upload of `length` bytes. 200 + `Dexwild-Episode-State: stored`: our server
-        already holds this episode with this sha256, nothing to send."""
-        status, headers, body = self._request(
-            "POST", self.files_url, {"Upload-Length": str(length), "Upload-Metadata": encode_metadata(metadata)})
+        already holds this episode with this sha256, nothing to send. `source`: send the bytes with the
+        POST (creation-with-upload, one request less) where the server offers it; for small files."""
+        headers = {"Upload-Length": str(length), "Upload-Metadata": encode_metadata(metadata)}
+        n = 0
+        if source is not None and length and self.with_upload:
+            n = length
+            headers["Content-Type"] = "application/offset+octet-stream"
+            if self.checksums:
+                h = hashlib.sha256()
+                for piece in source.pieces(0, n):
+                    h.update(piece)
+                headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
+        status, headers, body = self._request("POST", self.files_url, headers, source if n else None, 0, n)
         if status == 200 and headers.get("dexwild-episode-state", "").lower() == "stored":
             return Created(None, already_stored=True)
         if status != 201:
@@ -304,7 +325,15 @@ class TusClient:
         url = urljoin(self.files_url, location)
         if not self.owns(url):
             raise TusError(f"the server gave an upload URL on another host ({url}); not following it", REFUSED)
-        return Created(url)
+        if not n:
+            return Created(url)
+        try:
+            offset = int(headers["upload-offset"])
+        except (KeyError, ValueError):
+            raise TusError("the server took the POST's body but gave no valid Upload-Offset", REFUSED, status) from None
+        if not 0 <= offset <= length:
+            raise TusError(f"the server says offset {offset} for a {length}-byte file", REFUSED, status)
+        return Created(url, offset=offset, word=EpisodeWord.from_headers(headers) if offset == length else None)
 
     def head(self, url: str) -> tuple[int, int | None]:
         """(offset the server has durably, Upload-Length or None when deferred)."""

@@ -36,7 +36,7 @@ from trainer.ingest.uploads import UPLOAD_ID, BadUpload, Upload, UploadInfo, Upl
 log = logging.getLogger(__name__)
 
 TUS_VERSION = "1.0.0"
-TUS_EXTENSIONS = "creation,termination,expiration,checksum"
+TUS_EXTENSIONS = "creation,creation-with-upload,termination,expiration,checksum"
 CHECKSUMS = ("sha256", "sha1", "md5")  # tuspy's default is sha1; sha256 is what our client sends
 STATE_HEADER = "Dexwild-Episode-State"
 SHA256_HEADER = "Dexwild-Episode-Sha256"  # with `stored`: the client needs no GET /episodes/<id> to verify
@@ -63,6 +63,19 @@ def _parse_checksum(header: str | None) -> tuple[str, bytes] | None:
         return alg, base64.b64decode(digest.strip(), validate=True)
     except binascii.Error:
         raise BadUpload("Upload-Checksum: the digest is not base64") from None
+
+
+def _body_size(request: Request) -> int:
+    """The body's length from Content-Length (0: none). A body without one (chunked) is refused: its
+    length must be checked against the upload's before the first byte is written."""
+    if "content-length" not in request.headers:
+        if "chunked" in request.headers.get("transfer-encoding", "").lower():
+            raise BadUpload("a POST with a body needs a Content-Length")
+        return 0
+    value = request.headers["content-length"].strip()
+    if not value.isdigit():
+        raise BadUpload("Content-Length is not a number")
+    return int(value)
 
 
 def _int_header(request: Request, name: str) -> int:
@@ -167,8 +180,14 @@ class IngestServer:
             if "upload-defer-length" in request.headers:
                 raise BadUpload("Upload-Defer-Length is not supported: give Upload-Length")
             length = _int_header(request, "upload-length")
-            if int(request.headers.get("content-length") or 0) > 0:
-                raise BadUpload("creation with a body is not supported: send the bytes with PATCH")
+            body = _body_size(request)  # creation-with-upload: the first bytes come with the POST
+            if body and request.headers.get("content-type", "").split(";")[0].strip().lower() != OCTET_STREAM:
+                return _text(415, f"a POST with a body needs Content-Type {OCTET_STREAM}")
+            if body and body > length:
+                raise BadUpload(f"the body ({body} bytes) would pass Upload-Length {length}; nothing created")
+            if body and self.config.max_chunk_bytes and body > self.config.max_chunk_bytes:
+                return _text(413, f"a chunk may be at most {self.config.max_chunk_bytes} bytes on this server")
+            checksum = _parse_checksum(request.headers.get("upload-checksum")) if body else None
             info = UploadInfo.from_request(UploadTable.new_id(), length, request.headers.get("upload-metadata", ""), device)
         except BadUpload as e:
             return _text(400, str(e))
@@ -185,7 +204,16 @@ class IngestServer:
             return _text(507, short)
         upload = await self._in_thread(self.uploads.create, info)
         log.info("upload %s created by %s: %s of %s, %d bytes", info.upload_id, device, info.role, info.episode_id, length)
-        return _text(201, headers={"Location": f"/files/{info.upload_id}", "Upload-Expires": self._expires(upload)})
+        created = {"Location": f"/files/{info.upload_id}", "Upload-Expires": self._expires(upload)}
+        if not body:
+            return _text(201, headers=created)
+        # The body as a first PATCH at offset 0. However it ends, the upload exists: the answer says
+        # where it is and how much of it is durable, so that the client can go on with PATCH.
+        answer = await self._take_chunk(request, upload, 0, checksum)
+        if isinstance(answer, Response):
+            answer.headers.update(created | {"Upload-Offset": str(upload.durable_offset)})
+            return answer
+        return _text(201, headers=created | answer)
 
     def _space_short(self, length: int) -> str:
         """Why the disk cannot take `length` more bytes (counting what open uploads still need), or ''."""
@@ -253,6 +281,13 @@ class IngestServer:
             return _text(400, f"this chunk ({size} bytes at {offset}) would pass Upload-Length {upload.info.length}; nothing written")
         if size is not None and self.config.max_chunk_bytes and size > self.config.max_chunk_bytes:
             return _text(413, f"a chunk may be at most {self.config.max_chunk_bytes} bytes on this server")
+        answer = await self._take_chunk(request, upload, offset, checksum)
+        return answer if isinstance(answer, Response) else _text(204, headers=answer)
+
+    async def _take_chunk(self, request: Request, upload: Upload, offset: int,
+                          checksum: tuple[str, bytes] | None) -> Response | dict[str, str]:
+        """The request's body into the upload at `offset`, and the episode settled when that completes
+        it; the answer's headers, or the refusal."""
         async with self._writing(upload) as got:
             if not got:
                 return _text(423, "another request is still writing this upload; retry shortly")
@@ -266,7 +301,7 @@ class IngestServer:
                 return _text(refused.status, refused.message, {"Upload-Offset": str(upload.durable_offset)})
         headers = {"Upload-Offset": str(upload.durable_offset), "Upload-Expires": self._expires(upload)}
         if not upload.complete:
-            return _text(204, headers=headers)
+            return headers
         async with self._settling():
             outcome: Outcome = await self._in_thread(self.book.settle, upload.info.episode_id)
         headers[STATE_HEADER] = outcome.state
@@ -276,7 +311,7 @@ class IngestServer:
             return _text(409, outcome.reason, headers)
         if outcome.disk_full:
             return _text(507, outcome.reason, headers)
-        return _text(204, headers=headers)
+        return headers
 
     # -- episode routes --------------------------------------------------------------------------
 
