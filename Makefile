@@ -28,9 +28,12 @@ system-deps:
 	@bash tools/system-deps.sh
 
 # Two workers, a test file each at a time (module fixtures stay in one process): many tests wait on
-# real processes, sockets and devices' rates, so two run in about 40% of the time of one.
+# real processes, sockets and devices' rates, so two run in about 40% of the time of one. Then the
+# `realtime` tests alone: a recording judged under the other worker's load failed for a stalled
+# stream (a glove gap of 0.26 s) in one fresh-clone run of three.
 test: $(STAMP) system-deps
-	$(PY) -m pytest -q -n 2 --dist loadfile
+	$(PY) -m pytest -q -n 2 --dist loadfile -m "not realtime"
+	$(PY) -m pytest -q -m realtime
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_recorder.py

@@ -33,6 +33,8 @@ from tests.xvfb_gui import (CLOSE_TITLE, COLLECTOR_LIST, DEBOUNCE_S, DELETE_TITL
                             SCREEN, SHOTS, TITLE, VIEW_TITLE, WAIT_S)
 from ui import style
 
+pytestmark = pytest.mark.realtime  # its recorder records in real time: run alone (pyproject.toml)
+
 
 def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
     """Record 3 (one with the cube out of view: red verdict after STOP), delete that one with Page

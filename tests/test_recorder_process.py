@@ -30,6 +30,7 @@ from ui.card import short_id
 from ui.main_window import MainWindow
 
 ENV = os.environ | {"QT_QPA_PLATFORM": "offscreen", "PYTHONUNBUFFERED": "1"}
+pytestmark = pytest.mark.realtime  # its recorder records in real time: run alone (pyproject.toml)
 
 
 def _rig_file(tmp_path: Path) -> Path:
