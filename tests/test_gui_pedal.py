@@ -134,7 +134,7 @@ def test_the_pedal_alone_records_judges_deletes_and_undoes(start_gui):
         if rig.windows(CLOSE_TITLE):
             break
     rig.wait(lambda: bool(rig.windows(CLOSE_TITLE)),
-             f"the close question (windows on the screen: {w.viewable_names(rig)})", timeout=1.0)
+             f"the close question (windows on the screen: {w.viewable(rig, names=True)})", timeout=1.0)
     rig.shot("close-question")
     assert rig.status()["state"] == "recording" and rig.windows(TITLE) == [window]
 

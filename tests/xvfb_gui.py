@@ -206,25 +206,15 @@ class Rig:
             d.close()
 
 
-def viewable_names(rig: Rig) -> list[str]:
-    """The names of the X windows on the screen now: what a failed wait had in front of it."""
+def viewable(rig: Rig, names: bool = False) -> list:
+    """The X windows on the screen now (a dropdown's list is one of its own): their ids, or their
+    names (what a failed wait had in front of it)."""
     from Xlib import X, display
 
     d = display.Display(rig.display)
     try:
-        return [str(w.get_wm_name() or f"0x{w.id:x}") for w in d.screen().root.query_tree().children
-                if w.get_attributes().map_state == X.IsViewable]
-    finally:
-        d.close()
-
-
-def viewable(rig: Rig) -> list[int]:
-    """The X windows on the screen now (a dropdown's list is one of its own)."""
-    from Xlib import X, display
-
-    d = display.Display(rig.display)
-    try:
-        return [w.id for w in d.screen().root.query_tree().children if w.get_attributes().map_state == X.IsViewable]
+        shown = [w for w in d.screen().root.query_tree().children if w.get_attributes().map_state == X.IsViewable]
+        return [str(w.get_wm_name() or f"0x{w.id:x}") for w in shown] if names else [w.id for w in shown]
     finally:
         d.close()
 

@@ -305,15 +305,9 @@ class TusClient:
         already holds this episode with this sha256, nothing to send. `source`: send the bytes with the
         POST (creation-with-upload, one request less) where the server offers it; for small files."""
         headers = {"Upload-Length": str(length), "Upload-Metadata": encode_metadata(metadata)}
-        n = 0
-        if source is not None and length and self.with_upload:
-            n = length
-            headers["Content-Type"] = "application/offset+octet-stream"
-            if self.checksums:
-                h = hashlib.sha256()
-                for piece in source.pieces(0, n):
-                    h.update(piece)
-                headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
+        n = length if source is not None and length and self.with_upload else 0
+        if n:
+            headers |= self._chunk_headers(source, 0, n)
         status, headers, body = self._request("POST", self.files_url, headers, source if n else None, 0, n)
         if status == 200 and headers.get("dexwild-episode-state", "").lower() == "stored":
             return Created(None, already_stored=True)
@@ -335,6 +329,17 @@ class TusClient:
             raise TusError(f"the server says offset {offset} for a {length}-byte file", REFUSED, status)
         return Created(url, offset=offset, word=EpisodeWord.from_headers(headers) if offset == length else None)
 
+    def _chunk_headers(self, source: Source, offset: int, n: int) -> dict[str, str]:
+        """A body of upload bytes: its Content-Type, and its sha256 where checksums are used (the
+        chunk is read once for it, once to send: never held whole)."""
+        headers = {"Content-Type": "application/offset+octet-stream"}
+        if self.checksums:
+            h = hashlib.sha256()
+            for piece in source.pieces(offset, n):
+                h.update(piece)
+            headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
+        return headers
+
     def head(self, url: str) -> tuple[int, int | None]:
         """(offset the server has durably, Upload-Length or None when deferred)."""
         status, headers, body = self._request("HEAD", url, {"Cache-Control": "no-store"})
@@ -352,12 +357,7 @@ class TusClient:
     def patch(self, url: str, offset: int, source: Source, n: int, pause_now: Callable[[], bool] | None = None,
               on_sent: Callable[[int], None] | None = None) -> tuple[int, dict[str, str]]:
         """Send `n` bytes of `source` at `offset`; the new offset the server reports, and its headers."""
-        headers = {"Content-Type": "application/offset+octet-stream", "Upload-Offset": str(offset)}
-        if self.checksums:
-            h = hashlib.sha256()
-            for piece in source.pieces(offset, n):
-                h.update(piece)
-            headers["Upload-Checksum"] = "sha256 " + base64.b64encode(h.digest()).decode("ascii")
+        headers = {"Upload-Offset": str(offset)} | self._chunk_headers(source, offset, n)
         status, reply, body = self._request("PATCH", url, headers, source, offset, n, pause_now, on_sent)
         if status not in (200, 204):
             raise _status_error(status, body, reply, "sending a chunk")

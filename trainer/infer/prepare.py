@@ -14,10 +14,11 @@ import numpy as np
 
 from trainer.data.augment import eval_image
 from trainer.infer.chunk import Observation, ObservationError, split_poses
+from trainer.process.config import ProcessConfig
 from trainer.process.images import square
 from trainer.process.representation import build_state
 
-DATASET_IMAGE_SIZE = 224  # docs/FORMAT.md: the stored palm images' default size (a checkpoint says its own)
+DATASET_IMAGE_SIZE = ProcessConfig.image_size  # the stored palm images' default (a checkpoint says its own)
 MAX_SIDE = 4096  # pixels: a larger frame is a mistake (or an attack), not a palm camera
 MAX_POSES = 1024  # rows of EE pose history accepted (only the last history + To are used)
 
@@ -33,7 +34,7 @@ class Layout:
     cameras: tuple[str, ...]
     image_size: int  # the policy's input
     crop_ratio: float
-    dataset_image_size: int = DATASET_IMAGE_SIZE  # the side of the square palm images it was trained on
+    dataset_image_size: int  # the side of the square palm images it was trained on
 
     @property
     def poses_needed(self) -> int:

@@ -167,8 +167,8 @@ class EpisodeBook:
         conflict = ""
         for u in uploads:
             if u.info.role == "mcap":
-                sha = self.uploads.sha256(u)
-                if rec.sha256 not in (sha, u.info.sha256):  # the same file (even if damaged in transit)
+                # The same file (even if damaged in transit): its declared sha256 says so, or its bytes.
+                if rec.sha256 != u.info.sha256 and rec.sha256 != self.uploads.sha256(u):
                     conflict = f"episode {rec.episode_id} is already stored with another file; not replacing it"
             else:
                 try:

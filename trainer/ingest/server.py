@@ -65,17 +65,27 @@ def _parse_checksum(header: str | None) -> tuple[str, bytes] | None:
         raise BadUpload("Upload-Checksum: the digest is not base64") from None
 
 
-def _body_size(request: Request) -> int:
-    """The body's length from Content-Length (0: none). A body without one (chunked) is refused: its
-    length must be checked against the upload's before the first byte is written."""
+def _body_size(request: Request, chunked_ok: bool = False) -> int | None:
+    """The body's length from Content-Length; 0 for none. A body without one (chunked) is None where
+    `chunked_ok` (a PATCH: its bytes are counted as they come), else refused (a POST: whether it has
+    a body at all must be known before the upload is created)."""
     if "content-length" not in request.headers:
         if "chunked" in request.headers.get("transfer-encoding", "").lower():
+            if chunked_ok:
+                return None
             raise BadUpload("a POST with a body needs a Content-Length")
         return 0
     value = request.headers["content-length"].strip()
     if not value.isdigit():
         raise BadUpload("Content-Length is not a number")
     return int(value)
+
+
+def _not_upload_bytes(request: Request) -> Response | None:
+    """415 unless the body is declared as upload bytes (a PATCH's, or a POST's with its creation)."""
+    if request.headers.get("content-type", "").split(";")[0].strip().lower() != OCTET_STREAM:
+        return _text(415, f"Content-Type must be {OCTET_STREAM}")
+    return None
 
 
 def _int_header(request: Request, name: str) -> int:
@@ -181,12 +191,9 @@ class IngestServer:
                 raise BadUpload("Upload-Defer-Length is not supported: give Upload-Length")
             length = _int_header(request, "upload-length")
             body = _body_size(request)  # creation-with-upload: the first bytes come with the POST
-            if body and request.headers.get("content-type", "").split(";")[0].strip().lower() != OCTET_STREAM:
-                return _text(415, f"a POST with a body needs Content-Type {OCTET_STREAM}")
-            if body and body > length:
-                raise BadUpload(f"the body ({body} bytes) would pass Upload-Length {length}; nothing created")
-            if body and self.config.max_chunk_bytes and body > self.config.max_chunk_bytes:
-                return _text(413, f"a chunk may be at most {self.config.max_chunk_bytes} bytes on this server")
+            refused = (_not_upload_bytes(request) or self._chunk_refusal(body, 0, length)) if body else None
+            if refused is not None:
+                return refused
             checksum = _parse_checksum(request.headers.get("upload-checksum")) if body else None
             info = UploadInfo.from_request(UploadTable.new_id(), length, request.headers.get("upload-metadata", ""), device)
         except BadUpload as e:
@@ -269,20 +276,29 @@ class IngestServer:
         upload = self._owned_upload(request, upload_id)
         if isinstance(upload, Response):
             return upload
-        if request.headers.get("content-type", "").split(";")[0].strip().lower() != OCTET_STREAM:
-            return _text(415, f"Content-Type must be {OCTET_STREAM}")
+        refused = _not_upload_bytes(request)
+        if refused is not None:
+            return refused
         try:
             offset = _int_header(request, "upload-offset")
             checksum = _parse_checksum(request.headers.get("upload-checksum"))
-            size = int(request.headers["content-length"]) if "content-length" in request.headers else None
-        except (BadUpload, ValueError) as e:
-            return _text(400, str(e) if isinstance(e, BadUpload) else "Content-Length is not a number")
-        if size is not None and offset + size > upload.info.length:
-            return _text(400, f"this chunk ({size} bytes at {offset}) would pass Upload-Length {upload.info.length}; nothing written")
-        if size is not None and self.config.max_chunk_bytes and size > self.config.max_chunk_bytes:
-            return _text(413, f"a chunk may be at most {self.config.max_chunk_bytes} bytes on this server")
+            size = _body_size(request, chunked_ok=True)
+        except BadUpload as e:
+            return _text(400, str(e))
+        refused = self._chunk_refusal(size, offset, upload.info.length)
+        if refused is not None:
+            return refused
         answer = await self._take_chunk(request, upload, offset, checksum)
         return answer if isinstance(answer, Response) else _text(204, headers=answer)
+
+    def _chunk_refusal(self, size: int | None, offset: int, length: int) -> Response | None:
+        """Why a body of `size` bytes (None: not said) cannot go into an upload of `length` at `offset`,
+        before any byte is written; None when it may."""
+        if size is not None and offset + size > length:
+            return _text(400, f"this chunk ({size} bytes at {offset}) would pass Upload-Length {length}; nothing written")
+        if size is not None and self.config.max_chunk_bytes and size > self.config.max_chunk_bytes:
+            return _text(413, f"a chunk may be at most {self.config.max_chunk_bytes} bytes on this server")
+        return None
 
     async def _take_chunk(self, request: Request, upload: Upload, offset: int,
                           checksum: tuple[str, bytes] | None) -> Response | dict[str, str]:

@@ -115,8 +115,8 @@ class Upload:
         self.durable_offset = 0  # bytes fsynced in the data file: the only offset ever reported
         # Bytes handed in order, from byte 0, to the table's hash worker (which then knows the file's
         # sha256); None when it cannot (after a restart, or a cut the worker could not follow):
-        # completion then reads the file back.
-        self.hashed: int | None = 0
+        # completion then reads the file back. Only an MCAP's is asked for: a manifest is read whole.
+        self.hashed: int | None = 0 if info.role == "mcap" else None
         self.write_lock: Any = None  # an asyncio.Lock, made by the server on first use
         self.stop_requested: Any = None  # an asyncio.Event: a newer PATCH wants this upload
         self.removed = False
@@ -265,7 +265,8 @@ class UploadTable:
             os.close(fd)
         upload.pending_path.unlink(missing_ok=True)
         upload.durable_offset = size
-        upload.hashed = 0 if size == 0 else None  # the previous process's hash went with it
+        if size:
+            upload.hashed = None  # the previous process's hash went with it
         return upload
 
     def create(self, info: UploadInfo) -> Upload:
