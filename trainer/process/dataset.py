@@ -13,7 +13,7 @@ import json
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 import zarr
@@ -31,6 +31,7 @@ FORMAT = "dexwild-dataset"
 VERSION = 1
 ROWS_PER_CHUNK = 1024
 IMAGE_BYTES_PER_CHUNK = 4 * 2**20
+ImageSource = Callable[[EpisodeOutcome, str], "tuple[np.ndarray, np.ndarray]"]  # (JPEGs end to end, offsets)
 
 
 @dataclass
@@ -118,8 +119,43 @@ def _columns(outcomes: list[EpisodeOutcome], config: ProcessConfig, history: int
     return {k: np.concatenate(v) for k, v in cols.items()}, clipped, before, np.vstack(after or [np.zeros((0, 6))])
 
 
-def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessConfig, extra: dict[str, Any] | None = None) -> DatasetSummary:
-    """Write one dataset store from kept episodes of the same embodiment and hands (replaces `path`)."""
+def held_images(outcome: EpisodeOutcome, camera: str) -> tuple[np.ndarray, np.ndarray]:
+    """An ImageSource for outcomes that carry their images (fresh from process_episode)."""
+    return outcome.images[camera]
+
+
+def _write_camera(group: zarr.Group, outcomes: list[EpisodeOutcome], camera: str, images: ImageSource) -> None:
+    """One camera's frames of every episode, in order, as `data` (the JPEGs end to end) and
+    `offsets`. Episodes are fetched one at a time and written in whole chunks as they fill, so a
+    build holds one episode's frames and one chunk, never the dataset's images."""
+    data = group.create_array("data", shape=(0,), dtype=np.uint8, chunks=(IMAGE_BYTES_PER_CHUNK,),
+                              compressors=None,  # JPEG: no gain
+                              config={"write_empty_chunks": True})  # frames are never all zeros: skip checking each chunk
+    offsets, carry, written = [np.zeros(1, np.int64)], np.zeros(0, np.uint8), 0
+    for o in outcomes:
+        blob, off = images(o, camera)
+        if len(off) != len(o.arrays["valid"]) + 1 or int(off[-1]) != len(blob):
+            raise ValueError(f"episode {o.episode_id}: the {camera} frames do not match its steps")
+        offsets.append(off[1:] + written + len(carry))
+        buf = np.concatenate([carry, blob])
+        del blob
+        whole = len(buf) - len(buf) % IMAGE_BYTES_PER_CHUNK
+        if whole:  # chunk-aligned writes: no chunk is read back and rewritten
+            data.resize((written + whole,))
+            data[written:written + whole] = buf[:whole]
+            written += whole
+        carry = buf[whole:].copy()  # less than a chunk, for the next episode's first write
+    if len(carry):
+        data.resize((written + len(carry),))
+        data[written:] = carry
+    group.create_array("offsets", data=np.concatenate(offsets), chunks=(ROWS_PER_CHUNK * 8,))
+
+
+def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessConfig, extra: dict[str, Any] | None = None,
+                  images: ImageSource = held_images) -> DatasetSummary:
+    """Write one dataset store from kept episodes of the same embodiment and hands (replaces `path`).
+    `images(outcome, camera)` gives an episode's frames of one camera when they are written: the
+    runner reads them from its cache then, so that outcomes need not carry them."""
     outcomes = sorted(outcomes, key=lambda o: o.episode_id)
     first = outcomes[0]
     sides, cams = first.stats["sides"], first.stats["cameras"]
@@ -138,17 +174,9 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
         grp.create_array(k, data=arr, chunks=(ROWS_PER_CHUNK,) + arr.shape[1:])
     meta = root.require_group("meta")
     meta.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
-    images = root.require_group("images")
+    group = root.require_group("images")
     for c in cams:
-        blobs = [o.images[c] for o in outcomes]
-        flat = np.concatenate([b[0] for b in blobs]) if blobs else np.zeros(0, np.uint8)
-        offs, base = [np.zeros(1, np.int64)], 0
-        for d, off in blobs:
-            offs.append(off[1:] + base)
-            base += len(d)
-        g = images.require_group(c)
-        g.create_array("data", data=flat, chunks=(IMAGE_BYTES_PER_CHUNK,), compressors=None)  # JPEG: no gain
-        g.create_array("offsets", data=np.concatenate(offs), chunks=(ROWS_PER_CHUNK * 8,))
+        _write_camera(group.require_group(c), outcomes, c, images)
     root.attrs.update({
         "format": FORMAT, "version": VERSION,
         "embodiment": first.stats["embodiment"], "sides": sides, "hand": config.hand,
@@ -200,4 +228,4 @@ class Dataset:
         return json.dumps({k: v for k, v in self.attrs.items() if k != "normalization"}, indent=1)
 
 
-__all__ = ["Dataset", "DatasetSummary", "dataset_name", "write_dataset", "unpack"]
+__all__ = ["Dataset", "DatasetSummary", "ImageSource", "dataset_name", "held_images", "write_dataset", "unpack"]

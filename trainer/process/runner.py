@@ -3,8 +3,10 @@
 Per episode the work is cached under `<store>/work/<config fingerprint>/<episode_id>.{json,npz}`,
 keyed by the episode's sha256: a rerun with the same config skips it. One failing episode is
 reported as rejected and never stops the batch. Datasets and the report are rebuilt every run
-from the cache (cheap), each swapped in whole (`write_dataset`); a dataset that no kept episode
-fills any more (its last ones deleted) is removed. Workers write their results to the store
+from the cache, each swapped in whole (`write_dataset`); a build holds every episode's per-step
+arrays but only one episode's palm frames at a time, read from the cache as they are written, so
+its memory does not grow with the store's images. A dataset that no kept episode fills any more
+(its last ones deleted) is removed. Workers write their results to the store
 themselves, so on a cluster the store must be on storage every node sees.
 """
 from __future__ import annotations
@@ -132,18 +134,22 @@ def _ray_task(*args: Any) -> dict[str, Any]:
 
 
 def _load(work: Path, episode_id: str) -> EpisodeOutcome:
+    """A cached episode's record and per-step arrays; its frames stay in the cache (_cached_images)."""
     record = json.loads(_cache_file(work, episode_id, ".json").read_text())
     out = EpisodeOutcome(record["episode_id"], record["status"], record["reasons"], record["stats"])
     if out.status == KEPT:
         with np.load(_cache_file(work, episode_id, ".npz")) as z:
-            for k in z.files:
-                if k.startswith("img:"):
-                    _, cam, part = k.split(":")
-                    data, offsets = out.images.get(cam, (None, None))
-                    out.images[cam] = (z[k], offsets) if part == "data" else (data, z[k])
-                else:
-                    out.arrays[k] = z[k]
+            out.arrays = {k: z[k] for k in z.files if not k.startswith("img:")}
     return out
+
+
+def _cached_images(work: Path) -> Callable[[EpisodeOutcome, str], tuple[np.ndarray, np.ndarray]]:
+    """write_dataset's image source: one camera's frames of one episode, read from the cache as the
+    dataset writer reaches them (all of them at once would be the whole dataset's images in memory)."""
+    def images(outcome: EpisodeOutcome, camera: str) -> tuple[np.ndarray, np.ndarray]:
+        with np.load(_cache_file(work, outcome.episode_id, ".npz")) as z:
+            return z[f"img:{camera}:data"], z[f"img:{camera}:offsets"]
+    return images
 
 
 def _cached(work: Path, ep: RawEpisode) -> dict[str, Any] | None:
@@ -219,6 +225,26 @@ def _first_line(e: BaseException) -> str:
     return lines[0][:200] if lines else "no message"
 
 
+def build_datasets(out_dir: Path, work: Path, records: dict[str, dict[str, Any]], config: ProcessConfig
+                   ) -> list[DatasetSummary]:
+    """One dataset per embodiment and set of hands, from the cached kept episodes of `records`;
+    stale datasets removed; each episode's record and each summary get their fidelity figures."""
+    groups: dict[tuple[str, tuple[str, ...]], list[EpisodeOutcome]] = {}
+    for eid, r in records.items():
+        if r["status"] == KEPT:
+            key = (r["stats"]["embodiment"], tuple(r["stats"]["sides"]))
+            groups.setdefault(key, []).append(_load(work, eid))
+    out_dir.mkdir(parents=True, exist_ok=True)
+    datasets = [
+        write_dataset(out_dir / f"{dataset_name(emb, list(sides))}.zarr", outs, config, {"config_fingerprint": work.name},
+                      images=_cached_images(work))
+        for (emb, sides), outs in sorted(groups.items())
+    ]
+    _drop_stale(out_dir, datasets)
+    _add_fidelity(work, datasets, records, config)
+    return datasets
+
+
 def _drop_stale(out_dir: Path, written: list[DatasetSummary]) -> None:
     """Dataset stores this run did not write (no kept episode of theirs is left in the raw store)
     and side names left by a killed run: derived data, so removed rather than left out of date."""
@@ -256,19 +282,7 @@ def process_store(
     bar.close()
     for r in results:
         records[r["episode_id"]] = r
-    groups: dict[tuple[str, tuple[str, ...]], list[EpisodeOutcome]] = {}
-    for eid, r in records.items():
-        if r["status"] == KEPT:
-            key = (r["stats"]["embodiment"], tuple(r["stats"]["sides"]))
-            groups.setdefault(key, []).append(_load(work, eid))
-    out_dir = Path(store_root) / DATASETS
-    out_dir.mkdir(parents=True, exist_ok=True)
-    datasets = [
-        write_dataset(out_dir / f"{dataset_name(emb, list(sides))}.zarr", outs, config, {"config_fingerprint": work.name})
-        for (emb, sides), outs in sorted(groups.items())
-    ]
-    _drop_stale(out_dir, datasets)
-    _add_fidelity(work, datasets, records, config)
+    datasets = build_datasets(Path(store_root) / DATASETS, work, records, config)
     from trainer.process.report import write_report
 
     ordered = {e.episode_id: records[e.episode_id] for e in episodes}
