@@ -4,58 +4,23 @@ or are fetched from the processing cache as the writer reaches them."""
 from __future__ import annotations
 
 import weakref
-from pathlib import Path
 
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
-from contract.hands import joint_names
 from trainer.process.config import ProcessConfig
 from trainer.process.dataset import IMAGE_BYTES_PER_CHUNK, Dataset, held_images, write_dataset
 from trainer.process.episode import KEPT, EpisodeOutcome
 from trainer.process.images import pack
 from trainer.process.runner import _cached_images, _load, _save
-
-CAMERAS = ["right_palm_thumb", "right_palm_pinky"]
-
-
-def _episode(episode_id: str, steps: int, seed: int, config: ProcessConfig) -> tuple[EpisodeOutcome, dict[str, list[bytes]]]:
-    """A kept one-hand episode with frames of varying size (as JPEGs vary) and a few invalid steps
-    without frames; also the frames themselves, per camera."""
-    rng = np.random.default_rng(seed)
-    valid = rng.random(steps) > 0.05
-    frames = {c: [rng.bytes(int(rng.integers(5_000, 15_000))) if v else b"" for v in valid] for c in CAMERAS}
-    out = EpisodeOutcome(episode_id, KEPT, [], {"embodiment": "human", "sides": ["right"], "cameras": CAMERAS,
-                                                "steps": steps, "invalid_steps": int((~valid).sum()), "task": "t"})
-    n_joints = len(joint_names(config.hand))
-    out.arrays = {
-        "t_ns": 1_780_000_000_000_000_000 + np.arange(steps, dtype=np.int64) * 33_333_333, "valid": valid,
-        "p": (np.cumsum(rng.normal(0, 0.002, (steps, 3)), axis=0) + [0.4, 0.0, 0.3])[:, None, :],
-        "quat": Rotation.from_rotvec(np.cumsum(rng.normal(0, 0.01, (steps, 3)), axis=0)).as_quat()[:, None, :],
-        "joints": rng.uniform(0.0, 1.0, (steps, 1, n_joints)),
-    }
-    out.images = {c: pack(frames[c]) for c in CAMERAS}
-    return out, frames
+from tests.dataset_helpers import CAMERAS, frames_back, kept_episode
 
 
 @pytest.fixture(scope="module")
 def episodes() -> tuple[list[EpisodeOutcome], dict[str, dict[str, list[bytes]]]]:
     config = ProcessConfig()
-    made = [_episode(f"test-20260101T000000Z-{i:03d}", 300 + 40 * i, i, config) for i in range(4)]
+    made = [kept_episode(f"test-20260101T000000Z-{i:03d}", 300 + 40 * i, i, config) for i in range(4)]
     return [o for o, _ in made], {o.episode_id: f for o, f in made}
-
-
-def _frames_back(path: Path) -> dict[str, dict[str, list[bytes]]]:
-    """Per episode and camera, the frames as the dataset holds them (each array read once)."""
-    ds = Dataset(path)
-    ends = ds.episode_ends
-    cams = {c: (ds.root["images"][c]["data"][:].tobytes(), ds.root["images"][c]["offsets"][:]) for c in ds.attrs["cameras"]}
-    out: dict[str, dict[str, list[bytes]]] = {}
-    for i, eid in enumerate(ds.attrs["episode_ids"]):
-        rows = range(int(ends[i - 1]) if i else 0, int(ends[i]))
-        out[eid] = {c: [data[off[k]:off[k + 1]] for k in rows] for c, (data, off) in cams.items()}
-    return out
 
 
 def test_frames_cross_chunk_boundaries_and_read_back_byte_for_byte(episodes, tmp_path):
@@ -64,7 +29,7 @@ def test_frames_cross_chunk_boundaries_and_read_back_byte_for_byte(episodes, tmp
     assert per_camera > 2 * IMAGE_BYTES_PER_CHUNK  # episodes start and end inside chunks
     summary = write_dataset(tmp_path / "human-right.zarr", outcomes, ProcessConfig())
     assert summary.episodes == 4
-    assert _frames_back(summary.path) == frames
+    assert frames_back(summary.path) == frames
     ds = Dataset(summary.path)
     assert ds.image(CAMERAS[1], 5) == frames[outcomes[0].episode_id][CAMERAS[1]][5]  # the reader's own way
     for c in CAMERAS:
@@ -91,7 +56,7 @@ def test_frames_fetched_one_episode_at_a_time_give_the_same_dataset(episodes, tm
     bare = [EpisodeOutcome(o.episode_id, o.status, o.reasons, o.stats, arrays=o.arrays) for o in outcomes]
     lazy = write_dataset(tmp_path / "lazy.zarr", bare, ProcessConfig(), images=fetch)
     assert alive_at_each_call == [0] * (len(outcomes) * len(CAMERAS))
-    assert _frames_back(lazy.path) == frames
+    assert frames_back(lazy.path) == frames
     held = write_dataset(tmp_path / "held.zarr", outcomes, ProcessConfig())
     a, b = Dataset(lazy.path), Dataset(held.path)
     for name in ("action", "state", "ee_pose", "hand_joints", "valid", "t_ns"):
@@ -107,13 +72,14 @@ def test_the_runner_reads_frames_from_its_cache_only_when_writing(episodes, tmp_
     loaded = [_load(work, o.episode_id) for o in outcomes]
     assert all(not o.images and o.arrays["valid"].shape == (o.stats["steps"],) for o in loaded)
     summary = write_dataset(tmp_path / "cached.zarr", loaded, ProcessConfig(), images=_cached_images(work))
-    assert _frames_back(summary.path) == frames
+    assert frames_back(summary.path) == frames
 
 
-def test_frames_that_do_not_match_the_steps_are_refused_by_episode(episodes, tmp_path):
+def test_frames_that_do_not_match_the_steps_are_refused_bykept_episode(episodes, tmp_path):
     outcomes, _ = episodes
     short = EpisodeOutcome(outcomes[1].episode_id, KEPT, [], outcomes[1].stats, arrays=outcomes[1].arrays,
                            images={c: pack([b"x"] * 10) for c in CAMERAS})
     with pytest.raises(ValueError, match=f"episode {outcomes[1].episode_id}: the right_palm_thumb frames do not match its steps"):
         write_dataset(tmp_path / "bad.zarr", [outcomes[0], short], ProcessConfig())
-    assert not (tmp_path / "bad.zarr").exists()  # nothing swapped in
+    assert not (tmp_path / "bad.zarr").exists()  # nothing swapped in,
+    assert not list((tmp_path / ".builds").iterdir())  # and the half-written build is gone

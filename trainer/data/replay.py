@@ -7,9 +7,16 @@ stored uncompressed on a local disk (as `dexwild process` writes it), read throu
 A buffer pickles as its path alone, so every DataLoader worker (fork or spawn) opens its own
 handles, and one forked after a parent read anything drops the parent's zarr handles (its numpy
 arrays and read-only maps are plain memory, shared copy-on-write).
+
+A buffer reads one build of its dataset to the end: `dexwild process` (and its watcher) writes each
+build into a folder of its own and points `<name>.zarr` at it (trainer/process/dataset_builds.py).
+Opening resolves the link once and holds a shared flock on that build's folder, which the writer
+respects: it removes an old build only when nobody holds it. Workers open the same build, never a
+newer one the link names by then.
 """
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from pathlib import Path
@@ -23,6 +30,7 @@ import zarr
 FORMAT = "dexwild-dataset"
 VERSION = 1
 STEP_ARRAYS = ("ee_pose", "hand_joints", "state", "valid")
+BUILDS = ".builds"  # the writer's folder of builds (trainer/process/dataset_builds.py)
 
 
 class DataError(Exception):
@@ -75,6 +83,32 @@ class _Blob:
         return parts[0] if len(parts) == 1 else np.concatenate(parts)  # a JPEG across two chunks: copied
 
 
+def _hold(build: Path, whole: bool = True) -> int | None:
+    """A shared flock on a build's folder (the writer leaves the folder alone while it is held);
+    the descriptor, or None when the folder is gone (or, `whole`, emptied by the writer before the
+    lock was ours)."""
+    try:
+        fd = os.open(build, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
+    except (FileNotFoundError, NotADirectoryError):
+        return None
+    fcntl.flock(fd, fcntl.LOCK_SH)  # waits only while the writer is removing this very build
+    if whole and not (build / "zarr.json").exists():
+        os.close(fd)
+        return None
+    return fd
+
+
+def _pin(path: Path) -> tuple[Path, int | None]:
+    """The build the dataset at `path` names now, held (a link swapped meanwhile is resolved again).
+    A plain folder (a copied dataset, or one from before builds) is simply itself."""
+    for _ in range(10):
+        build = Path(os.path.realpath(path))
+        fd = _hold(build, whole=path.is_symlink())
+        if fd is not None:
+            return build, fd
+    raise DataError(f"{path}: the dataset was replaced ten times while it was being opened; open it again")
+
+
 class ReplayBuffer:
     """One dataset store: attributes, the episode index, per-step arrays and JPEG bytes per step.
 
@@ -83,15 +117,29 @@ class ReplayBuffer:
 
     def __init__(self, path: str | os.PathLike[str]) -> None:
         self.path = Path(path)
+        self._fd: int | None = None
+        if not self.path.exists():
+            raise DataError(f"dataset not found: {self.path} (give the path of a .zarr store that `dexwild process` wrote)")
+        if not self.path.is_dir():
+            raise DataError(f"{self.path} is not a dexwild dataset: no zarr group there (expected a .zarr store "
+                            f"that `dexwild process` wrote)")
+        self.build, self._fd = _pin(self.path)  # the folder read from here on, whatever the link says later
         self.attrs = self._read_attrs()
         self._reset()
+
+    def close(self) -> None:
+        """Let the writer remove this build once it is not the current one (also at exit)."""
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+
+    def __del__(self) -> None:
+        self.close()
 
     # -- opening -----------------------------------------------------------------------------------
     def _read_attrs(self) -> dict[str, Any]:
         p = self.path
-        if not p.exists():
-            raise DataError(f"dataset not found: {p} (give the path of a .zarr store that `dexwild process` wrote)")
-        meta = _zarr_json(p) if p.is_dir() else None
+        meta = _zarr_json(self.build)
         if meta is None or meta.get("node_type") != "group":
             raise DataError(f"{p} is not a dexwild dataset: no zarr group there (expected a .zarr store "
                             f"that `dexwild process` wrote)")
@@ -115,10 +163,13 @@ class ReplayBuffer:
         self._offsets: dict[str, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"path": self.path, "attrs": self.attrs}  # workers open their own handles
+        return {"path": self.path, "build": self.build, "attrs": self.attrs}  # workers open their own handles
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.path, self.attrs = state["path"], state["attrs"]
+        self.path, self.build, self.attrs = state["path"], state["build"], state["attrs"]
+        self._fd = _hold(self.build)  # the same build as the parent's, which holds it too
+        if self._fd is None:
+            raise DataError(f"{self.path}: the build this run opened ({self.build.name}) is gone; start the run again")
         self._reset()
 
     @property
@@ -126,7 +177,7 @@ class ReplayBuffer:
         if self._pid != os.getpid():  # forked: zarr's handles belong to the parent
             self._pid, self._root, self._blobs = os.getpid(), None, {}
         if self._root is None:
-            self._root = zarr.open_group(str(self.path), mode="r")
+            self._root = zarr.open_group(str(self.build), mode="r")
         return self._root
 
     def _node(self, key: str) -> Any:
@@ -205,7 +256,7 @@ class ReplayBuffer:
         if camera not in self._blobs:
             if camera not in self.cameras:
                 raise DataError(f"{self.path}: no camera {camera!r} (it has {', '.join(self.cameras)})")
-            self._blobs[camera] = _Blob(self.path / "images" / camera / "data", self._node(f"images/{camera}/data"))
+            self._blobs[camera] = _Blob(self.build / "images" / camera / "data", self._node(f"images/{camera}/data"))
             if camera not in self._offsets:
                 self._offsets[camera] = np.asarray(self._node(f"images/{camera}/offsets")[:], np.int64)
         off = self._offsets[camera]

@@ -22,6 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from contract.hands import joint_names
 from trainer.process.config import ProcessConfig
+from trainer.process.dataset_builds import new_build, publish
 from trainer.process.episode import EpisodeOutcome
 from trainer.process.images import unpack
 from trainer.process.representation import build_action, build_state, matrices, rot6d
@@ -164,41 +165,37 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
     outliers = sum(int(n) for o in outcomes for n in o.stats.get("wrist_outliers", {}).values())
     ends = np.cumsum([len(o.arrays["valid"]) for o in outcomes]).astype(np.int64)
     valid = data["valid"]
-    tmp = path.with_name(path.name + ".writing")
-    if tmp.exists():
-        shutil.rmtree(tmp)
-    root = zarr.open_group(str(tmp), mode="w")
-    grp = root.require_group("data")
-    for k, v in data.items():
-        arr = v.astype(np.float32) if v.dtype == np.float64 else v
-        grp.create_array(k, data=arr, chunks=(ROWS_PER_CHUNK,) + arr.shape[1:])
-    meta = root.require_group("meta")
-    meta.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
-    group = root.require_group("images")
-    for c in cams:
-        _write_camera(group.require_group(c), outcomes, c, images)
-    root.attrs.update({
-        "format": FORMAT, "version": VERSION,
-        "embodiment": first.stats["embodiment"], "sides": sides, "hand": config.hand,
-        "joint_names": list(joint_names(config.hand)), "cameras": cams,
-        "policy_hz": config.policy_hz, "image_size": config.image_size, "history": history,
-        "episode_ids": [o.episode_id for o in outcomes], "tasks": [o.stats.get("task", "") for o in outcomes],
-        "normalization": {"action": _stats(data["action"][valid]), "state": _stats(data["state"][valid])},
-        "clip_percentiles": list(config.clip_percentiles), "clipped_values": clipped,
-        "smooth_sigma_steps": config.smooth_sigma_steps, "wrist_smooth_window_steps": config.wrist_smooth_window_steps,
-        "wrist_smooth_order": config.wrist_smooth_order, "wrist_outliers": outliers,
-        **(extra or {}),
-    })
-    # Swapped in by two renames: a reader, or a run killed at any point, never finds a half-written
-    # or half-removed dataset at `path` (for an instant, none). A derived dataset, rebuilt from the
-    # cache, so the old one is simply removed; raw episodes are elsewhere.
-    old = path.with_name(path.name + ".old")
-    if old.exists():
-        shutil.rmtree(old)
-    if path.exists():
-        path.rename(old)
-    tmp.rename(path)
-    shutil.rmtree(old, ignore_errors=True)
+    # A build of its own, swapped in by replacing the link at `path`: a reader, or a run killed at
+    # any point, never finds a half-written dataset there, and a training run keeps reading the
+    # build it opened (trainer/process/dataset_builds.py).
+    tmp, final = new_build(path)
+    try:
+        root = zarr.open_group(str(tmp), mode="w")
+        grp = root.require_group("data")
+        for k, v in data.items():
+            arr = v.astype(np.float32) if v.dtype == np.float64 else v
+            grp.create_array(k, data=arr, chunks=(ROWS_PER_CHUNK,) + arr.shape[1:])
+        meta = root.require_group("meta")
+        meta.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
+        group = root.require_group("images")
+        for c in cams:
+            _write_camera(group.require_group(c), outcomes, c, images)
+        root.attrs.update({
+            "format": FORMAT, "version": VERSION,
+            "embodiment": first.stats["embodiment"], "sides": sides, "hand": config.hand,
+            "joint_names": list(joint_names(config.hand)), "cameras": cams,
+            "policy_hz": config.policy_hz, "image_size": config.image_size, "history": history,
+            "episode_ids": [o.episode_id for o in outcomes], "tasks": [o.stats.get("task", "") for o in outcomes],
+            "normalization": {"action": _stats(data["action"][valid]), "state": _stats(data["state"][valid])},
+            "clip_percentiles": list(config.clip_percentiles), "clipped_values": clipped,
+            "smooth_sigma_steps": config.smooth_sigma_steps, "wrist_smooth_window_steps": config.wrist_smooth_window_steps,
+            "wrist_smooth_order": config.wrist_smooth_order, "wrist_outliers": outliers,
+            **(extra or {}),
+        })
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)  # a half-written build of ours: never a reader's
+        raise
+    publish(path, tmp, final)
     return DatasetSummary(path, len(outcomes), int(ends[-1]), data["action"].shape[1], data["state"].shape[1],
                           clipped, before, after, wrist_outliers=outliers)
 

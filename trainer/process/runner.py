@@ -3,7 +3,8 @@
 Per episode the work is cached under `<store>/work/<config fingerprint>/<episode_id>.{json,npz}`,
 keyed by the episode's sha256: a rerun with the same config skips it. One failing episode is
 reported as rejected and never stops the batch. Datasets and the report are rebuilt every run
-from the cache, each swapped in whole (`write_dataset`); a build holds every episode's per-step
+from the cache, each a new build that the dataset's link then names (`write_dataset`; a training
+run keeps reading the build it opened: trainer/process/dataset_builds.py); a build holds every episode's per-step
 arrays but only one episode's palm frames at a time, read from the cache as they are written, so
 its memory does not grow with the store's images. A dataset that no kept episode fills any more
 (its last ones deleted) is removed. Workers write their results to the store
@@ -13,7 +14,6 @@ from __future__ import annotations
 
 import json
 import logging
-import shutil
 import sys
 import traceback
 from dataclasses import dataclass, field
@@ -29,6 +29,7 @@ from trainer.process import fidelity
 from trainer.process.cache_marks import CRASHED, DAMAGED, WORK
 from trainer.process.config import ProcessConfig
 from trainer.process.dataset import Dataset, DatasetSummary, dataset_name, write_dataset
+from trainer.process.dataset_builds import remove_stale
 from trainer.process.episode import KEPT, REJECTED, EpisodeOutcome, process_episode
 from trainer.store import RawEpisode, RawStore
 
@@ -246,13 +247,10 @@ def build_datasets(out_dir: Path, work: Path, records: dict[str, dict[str, Any]]
 
 
 def _drop_stale(out_dir: Path, written: list[DatasetSummary]) -> None:
-    """Dataset stores this run did not write (no kept episode of theirs is left in the raw store)
-    and side names left by a killed run: derived data, so removed rather than left out of date."""
-    keep = {d.path.name for d in written}
-    for p in out_dir.iterdir():
-        ours = ".zarr" in p.name and p.name.endswith((".zarr", ".new", ".old", ".writing"))
-        if ours and p.is_dir() and p.name not in keep:
-            shutil.rmtree(p)
+    """Datasets this run did not write (no kept episode of theirs is left in the raw store) and side
+    names left by a killed run: derived data, so removed rather than left out of date."""
+    for name, held in remove_stale(out_dir, {d.path.name for d in written}).items():
+        log.info("%s: %d old build(s) kept while a reader holds them", name, held)
 
 
 def process_store(

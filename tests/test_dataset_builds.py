@@ -1,0 +1,141 @@
+"""A rebuild never changes a dataset under a reader: `<name>.zarr` links to the current build, a
+training reader (trainer/data/replay.py) reads the build it opened to the end, its DataLoader
+workers open that same build, and the writer removes an old build only once nobody holds it."""
+from __future__ import annotations
+
+import gc
+import multiprocessing as mp
+import pickle
+import shutil
+
+import numpy as np
+import pytest
+import zarr
+
+from trainer.data import replay
+from trainer.data.replay import ReplayBuffer
+from trainer.process import dataset_builds
+from trainer.process.config import ProcessConfig
+from trainer.process.dataset import write_dataset
+from trainer.process.runner import _drop_stale
+from tests.dataset_helpers import CAMERAS, frames_back, kept_episode
+
+
+@pytest.fixture(scope="module")
+def generations():
+    """Three sets of kept episodes, each later one with one more. The second adds one that sorts
+    first (another collector's), which moves every frame of the others within the store."""
+    config = ProcessConfig()
+    ids = ["test-20260101T000000Z-001", "test-20260101T000000Z-002", "test-20251231T000000Z-000",
+           "test-20260101T000000Z-003"]
+    made = [kept_episode(eid, 200 + 30 * i, 100 + i, config) for i, eid in enumerate(ids)]
+    outcomes = [o for o, _ in made]
+    frames = {o.episode_id: f for o, f in made}
+    return [outcomes[:2], outcomes[:3], outcomes[:4]], frames
+
+
+def _reader_frames(buf: ReplayBuffer) -> dict[str, dict[str, list[bytes]]]:
+    ends = buf.episode_ends
+    out = {}
+    for i, eid in enumerate(buf.attrs["episode_ids"]):
+        start = int(ends[i - 1]) if i else 0
+        out[eid] = {c: [buf.image(c, k) for k in range(start, int(ends[i]))] for c in CAMERAS}
+    return out
+
+
+def _worker_frames(state: bytes, q) -> None:
+    """In a spawned process, as a DataLoader worker gets the buffer: pickled."""
+    buf = pickle.loads(state)
+    q.put((str(buf.build), _reader_frames(buf)))
+
+
+def test_the_dataset_is_a_link_to_its_current_build(generations, tmp_path):
+    (first, second, _), frames = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    one = dataset_builds.current(path)
+    assert path.is_symlink() and one.parent.name == dataset_builds.BUILDS == replay.BUILDS
+    write_dataset(path, second, ProcessConfig())
+    two = dataset_builds.current(path)
+    assert two != one and not one.exists()  # nobody read the first: removed by the second build
+    assert dataset_builds.builds_of(path) == [two]
+    assert frames_back(path) == {o.episode_id: frames[o.episode_id] for o in second}
+    assert zarr.open_group(str(path), mode="r").attrs["episode_ids"] == sorted(o.episode_id for o in second)
+
+
+def test_a_reader_and_its_workers_keep_their_build_through_rebuilds(generations, tmp_path):
+    (first, second, third), frames = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    buf = ReplayBuffer(path)
+    assert buf.n_episodes == 2
+    state = pickle.dumps(buf)  # before the rebuilds: what a worker started now would get
+    write_dataset(path, second, ProcessConfig())
+    write_dataset(path, third, ProcessConfig())
+    want = {o.episode_id: frames[o.episode_id] for o in first}
+    # The reader's index and every frame it reads are the first build's, read after two rebuilds
+    # (when the rebuild replaced the store under it, half of such frames came back as other frames).
+    assert buf.n_episodes == 2 and _reader_frames(buf) == want
+    ctx = mp.get_context("spawn")
+    q = ctx.Queue()
+    p = ctx.Process(target=_worker_frames, args=(state, q))
+    p.start()
+    build, got = q.get(timeout=120)
+    p.join(60)
+    assert build == str(buf.build) and got == want
+    # Held: the first build stays; the second, which nobody read, was removed by the third.
+    assert dataset_builds.builds_of(path) == sorted([buf.build, dataset_builds.current(path).resolve()])
+    fresh = ReplayBuffer(path)
+    assert fresh.n_episodes == 4 and fresh.build != buf.build
+    buf.close()
+    del buf
+    gc.collect()
+    write_dataset(path, third, ProcessConfig())  # the next build finds the first unread: gone
+    assert dataset_builds.builds_of(path) == sorted([fresh.build, dataset_builds.current(path).resolve()])
+    fresh.close()
+
+
+def test_a_folder_from_before_builds_is_replaced_by_the_link(generations, tmp_path):
+    (first, second, _), frames = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    real = tmp_path / "copied.zarr"
+    real.mkdir()
+    shutil.copytree(dataset_builds.current(path), real, dirs_exist_ok=True)
+    path.unlink()
+    real.rename(path)  # a real folder where the link goes, as an older version or a copy leaves it
+    old = ReplayBuffer(path)
+    assert old.build == path.resolve() and old.n_episodes == 2
+    write_dataset(path, second, ProcessConfig())
+    assert path.is_symlink() and frames_back(path) == {o.episode_id: frames[o.episode_id] for o in second}
+    old.close()
+
+
+def test_a_dataset_no_episode_fills_is_removed_but_a_held_build_waits(generations, tmp_path):
+    (first, _, _), frames = generations
+    out = tmp_path / "datasets"
+    out.mkdir()
+    path = out / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    (out / "robot-right.zarr.writing").mkdir()  # left by a killed run of the old layout
+    buf = ReplayBuffer(path)
+    _drop_stale(out, [])  # the run kept no human episode
+    assert not path.exists() and not path.is_symlink() and not (out / "robot-right.zarr.writing").exists()
+    assert dataset_builds.builds_of(path) == [buf.build]  # still read
+    assert _reader_frames(buf) == {o.episode_id: frames[o.episode_id] for o in first}
+    buf.close()
+    _drop_stale(out, [])
+    assert dataset_builds.builds_of(path) == []
+
+
+def test_a_pickled_reader_whose_build_is_gone_says_so(generations, tmp_path):
+    (first, second, _), _ = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    buf = ReplayBuffer(path)
+    state = pickle.dumps(buf)
+    buf.close()
+    write_dataset(path, second, ProcessConfig())  # nobody holds the first now: removed
+    with pytest.raises(replay.DataError, match="the build this run opened .* is gone; start the run again"):
+        pickle.loads(state)
+    assert np.all(ReplayBuffer(path).episode_ends > 0)
