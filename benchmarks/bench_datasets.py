@@ -4,7 +4,9 @@
 
 Prints the build's wall time, its rate in episodes and image megabytes per second, and its peak
 memory (the child process's maximum resident set) beside the size of all the episodes' palm images:
-a build that held every image at once would need at least that much.
+a build that held every image at once would need at least that much. Three builds: the first; the
+same episodes again (nothing changed: the current build is kept after comparing its per-step
+arrays); one episode more (a new build, every frame copied again).
 
 The episodes are synthetic cache entries written with the runner's own cache writer: one hand, two
 palm cameras at the policy rate, each frame `--frame-kb` of random bytes (incompressible, as JPEG
@@ -93,15 +95,20 @@ def main() -> None:
         image_bytes = args.episodes * steps * frame * len(CAMERAS)
         print(f"{args.episodes} cached episodes of {args.seconds:g} s ({steps} steps, {len(CAMERAS)} cameras, "
               f"{args.frame_kb:g} KB frames): {image_bytes / 1e9:.2f} GB of images; made in {time.perf_counter() - t0:.1f} s")
-        (root / "records.json").write_text(json.dumps(records, default=float))
-        for label in ("first build", "rebuild (a dataset there)"):
+        extra = f"bench-20260101T000000Z-{args.episodes:04d}"
+        more = records | {extra: _save(work, f"{args.episodes:064x}", synthetic_episode(extra, steps, frame, config, args.episodes), {})}
+        for label, recs, n in (("first build", records, args.episodes),
+                               ("the same episodes again (the build is kept)", records, args.episodes),
+                               ("one episode more (a new build)", more, args.episodes + 1)):
+            (root / "records.json").write_text(json.dumps(recs, default=float))
             os.sync()  # the cache just written is not written back on the build's time
             done = subprocess.run([sys.executable, __file__, "--build", str(work), str(out_dir), str(root / "records.json")],
                                   check=True, capture_output=True, text=True)
             r = json.loads(done.stdout.strip().splitlines()[-1])
-            print(f"{label}: {r['wall_s']:.1f} s ({args.episodes / r['wall_s']:.1f} episodes/s, "
-                  f"{image_bytes / r['wall_s'] / 1e6:.0f} MB/s of images), {r['steps']} steps; "
-                  f"peak memory {r['peak_bytes'] / 1e9:.2f} GB ({r['peak_bytes'] / image_bytes:.2f}x the images)")
+            images = image_bytes * n / args.episodes
+            print(f"{label}: {r['wall_s']:.1f} s ({n / r['wall_s']:.1f} episodes/s, "
+                  f"{images / r['wall_s'] / 1e6:.0f} MB/s of images), {r['steps']} steps; "
+                  f"peak memory {r['peak_bytes'] / 1e9:.2f} GB ({r['peak_bytes'] / images:.2f}x the images)")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

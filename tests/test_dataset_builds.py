@@ -7,6 +7,7 @@ import gc
 import multiprocessing as mp
 import pickle
 import shutil
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -17,7 +18,7 @@ from trainer.data.replay import ReplayBuffer
 from trainer.process import dataset_builds
 from trainer.process.config import ProcessConfig
 from trainer.process.dataset import write_dataset
-from trainer.process.runner import _drop_stale
+from trainer.process.runner import _drop_stale, _save, build_datasets
 from tests.dataset_helpers import CAMERAS, frames_back, kept_episode
 
 
@@ -139,3 +140,41 @@ def test_a_pickled_reader_whose_build_is_gone_says_so(generations, tmp_path):
     with pytest.raises(replay.DataError, match="the build this run opened .* is gone; start the run again"):
         pickle.loads(state)
     assert np.all(ReplayBuffer(path).episode_ends > 0)
+
+
+def test_an_unchanged_dataset_keeps_its_build(generations, tmp_path):
+    """A run that changes nothing in a dataset (it changed another one, or nothing) keeps its
+    build: no frame copied again, and readers' builds are not multiplied."""
+    (first, second, _), frames = generations
+    path = tmp_path / "human-right.zarr"
+    config = ProcessConfig()
+    write_dataset(path, first, config, frames_key="k1")
+    kept = dataset_builds.current(path)
+    write_dataset(path, first, config, frames_key="k1")
+    assert dataset_builds.current(path) == kept and dataset_builds.builds_of(path) == [kept.resolve()]
+    for changed in ({"config": replace(config, clip_percentiles=(5.0, 95.0))},  # other actions and attributes
+                    {"frames_key": "k2"},  # other frames (an episode's file changed)
+                    {"frames_key": None}):  # no key: nothing can be vouched for
+        write_dataset(path, first, **({"config": config, "frames_key": "k1"} | changed))
+        assert dataset_builds.current(path) != kept, changed
+        kept = dataset_builds.current(path)
+    assert frames_back(path) == {o.episode_id: frames[o.episode_id] for o in first}
+
+
+def test_the_runner_keeps_builds_whose_episodes_did_not_change(generations, tmp_path):
+    (first, second, _), _ = generations
+    work, out = tmp_path / "work", tmp_path / "datasets"
+    work.mkdir()
+    records = {o.episode_id: _save(work, f"{i:064x}", o, {}) for i, o in enumerate(second)}
+    robot = kept_episode("test-20260101T000000Z-900", 150, 9, ProcessConfig())[0]
+    robot.stats = robot.stats | {"embodiment": "robot"}
+    records[robot.episode_id] = _save(work, "f" * 64, robot, {})
+    build_datasets(out, work, records, ProcessConfig())
+    links = {p.name: dataset_builds.current(p) for p in out.glob("*.zarr")}
+    assert sorted(links) == ["human-right.zarr", "robot-right.zarr"]
+    build_datasets(out, work, records, ProcessConfig())  # nothing new: both kept
+    assert {p.name: dataset_builds.current(p) for p in out.glob("*.zarr")} == links
+    records[first[0].episode_id] = _save(work, "e" * 64, first[0], {})  # one human episode's file changed
+    build_datasets(out, work, records, ProcessConfig())
+    now = {p.name: dataset_builds.current(p) for p in out.glob("*.zarr")}
+    assert now["robot-right.zarr"] == links["robot-right.zarr"] and now["human-right.zarr"] != links["human-right.zarr"]

@@ -22,7 +22,7 @@ from scipy.spatial.transform import Rotation
 
 from contract.hands import joint_names
 from trainer.process.config import ProcessConfig
-from trainer.process.dataset_builds import new_build, publish
+from trainer.process.dataset_builds import current, new_build, publish
 from trainer.process.episode import EpisodeOutcome
 from trainer.process.images import unpack
 from trainer.process.representation import build_action, build_state, matrices, rot6d
@@ -153,18 +153,38 @@ def _write_camera(group: zarr.Group, outcomes: list[EpisodeOutcome], camera: str
 
 
 def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessConfig, extra: dict[str, Any] | None = None,
-                  images: ImageSource = held_images) -> DatasetSummary:
-    """Write one dataset store from kept episodes of the same embodiment and hands (replaces `path`).
-    `images(outcome, camera)` gives an episode's frames of one camera when they are written: the
-    runner reads them from its cache then, so that outcomes need not carry them."""
+                  images: ImageSource = held_images, frames_key: str | None = None) -> DatasetSummary:
+    """Write one dataset store from kept episodes of the same embodiment and hands (a new build of
+    `path`). `images(outcome, camera)` gives an episode's frames of one camera when they are
+    written: the runner reads them from its cache then, so that outcomes need not carry them.
+    `frames_key` names those frames (the runner's: the episodes' ids and cached sha256s); when the
+    current build has the same key and holds the same per-step arrays and attributes as this one
+    would, it is kept as it is and nothing is written (a run that changed another dataset)."""
     outcomes = sorted(outcomes, key=lambda o: o.episode_id)
     first = outcomes[0]
     sides, cams = first.stats["sides"], first.stats["cameras"]
     history = config.history_single if len(sides) == 1 else config.history_bimanual
-    data, clipped, before, after = _columns(outcomes, config, history)
+    cols, clipped, before, after = _columns(outcomes, config, history)
+    data = {k: v.astype(np.float32) if v.dtype == np.float64 else v for k, v in cols.items()}
     outliers = sum(int(n) for o in outcomes for n in o.stats.get("wrist_outliers", {}).values())
     ends = np.cumsum([len(o.arrays["valid"]) for o in outcomes]).astype(np.int64)
     valid = data["valid"]
+    attrs = {
+        "format": FORMAT, "version": VERSION,
+        "embodiment": first.stats["embodiment"], "sides": sides, "hand": config.hand,
+        "joint_names": list(joint_names(config.hand)), "cameras": cams,
+        "policy_hz": config.policy_hz, "image_size": config.image_size, "history": history,
+        "episode_ids": [o.episode_id for o in outcomes], "tasks": [o.stats.get("task", "") for o in outcomes],
+        "normalization": {"action": _stats(cols["action"][valid]), "state": _stats(cols["state"][valid])},
+        "clip_percentiles": list(config.clip_percentiles), "clipped_values": clipped,
+        "smooth_sigma_steps": config.smooth_sigma_steps, "wrist_smooth_window_steps": config.wrist_smooth_window_steps,
+        "wrist_smooth_order": config.wrist_smooth_order, "wrist_outliers": outliers,
+        **({"frames_key": frames_key} if frames_key else {}), **(extra or {}),
+    }
+    summary = DatasetSummary(path, len(outcomes), int(ends[-1]), data["action"].shape[1], data["state"].shape[1],
+                             clipped, before, after, wrist_outliers=outliers)
+    if frames_key and _same_build(path, data, ends, attrs):
+        return summary
     # A build of its own, swapped in by replacing the link at `path`: a reader, or a run killed at
     # any point, never finds a half-written dataset there, and a training run keeps reading the
     # build it opened (trainer/process/dataset_builds.py).
@@ -172,32 +192,35 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
     try:
         root = zarr.open_group(str(tmp), mode="w")
         grp = root.require_group("data")
-        for k, v in data.items():
-            arr = v.astype(np.float32) if v.dtype == np.float64 else v
+        for k, arr in data.items():
             grp.create_array(k, data=arr, chunks=(ROWS_PER_CHUNK,) + arr.shape[1:])
         meta = root.require_group("meta")
         meta.create_array("episode_ends", data=ends, chunks=(max(1, len(ends)),))
         group = root.require_group("images")
         for c in cams:
             _write_camera(group.require_group(c), outcomes, c, images)
-        root.attrs.update({
-            "format": FORMAT, "version": VERSION,
-            "embodiment": first.stats["embodiment"], "sides": sides, "hand": config.hand,
-            "joint_names": list(joint_names(config.hand)), "cameras": cams,
-            "policy_hz": config.policy_hz, "image_size": config.image_size, "history": history,
-            "episode_ids": [o.episode_id for o in outcomes], "tasks": [o.stats.get("task", "") for o in outcomes],
-            "normalization": {"action": _stats(data["action"][valid]), "state": _stats(data["state"][valid])},
-            "clip_percentiles": list(config.clip_percentiles), "clipped_values": clipped,
-            "smooth_sigma_steps": config.smooth_sigma_steps, "wrist_smooth_window_steps": config.wrist_smooth_window_steps,
-            "wrist_smooth_order": config.wrist_smooth_order, "wrist_outliers": outliers,
-            **(extra or {}),
-        })
+        root.attrs.update(attrs)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)  # a half-written build of ours: never a reader's
         raise
     publish(path, tmp, final)
-    return DatasetSummary(path, len(outcomes), int(ends[-1]), data["action"].shape[1], data["state"].shape[1],
-                          clipped, before, after, wrist_outliers=outliers)
+    return summary
+
+
+def _same_build(path: Path, data: dict[str, np.ndarray], ends: np.ndarray, attrs: dict[str, Any]) -> bool:
+    """Whether the current build of `path` is what writing these would give: the same attributes
+    (its frames key among them) and the same per-step arrays, value for value."""
+    if current(path) is None:
+        return False
+    try:
+        root = zarr.open_group(str(path), mode="r")
+        if dict(root.attrs) != json.loads(json.dumps(attrs)):
+            return False
+        if not np.array_equal(root["meta"]["episode_ends"][:], ends):
+            return False
+        return all(root["data"][k].dtype == v.dtype and np.array_equal(root["data"][k][:], v) for k, v in data.items())
+    except (KeyError, OSError, ValueError):  # incomplete or damaged: write it again
+        return False
 
 
 class Dataset:

@@ -12,6 +12,7 @@ themselves, so on a cluster the store must be on storage every node sees.
 """
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import sys
@@ -238,12 +239,19 @@ def build_datasets(out_dir: Path, work: Path, records: dict[str, dict[str, Any]]
     out_dir.mkdir(parents=True, exist_ok=True)
     datasets = [
         write_dataset(out_dir / f"{dataset_name(emb, list(sides))}.zarr", outs, config, {"config_fingerprint": work.name},
-                      images=_cached_images(work))
+                      images=_cached_images(work), frames_key=_frames_key(records, outs))
         for (emb, sides), outs in sorted(groups.items())
     ]
     _drop_stale(out_dir, datasets)
     _add_fidelity(work, datasets, records, config)
     return datasets
+
+
+def _frames_key(records: dict[str, dict[str, Any]], outcomes: list[EpisodeOutcome]) -> str:
+    """What names a dataset's frames: its episodes and the sha256 of the file each was cached from
+    (the cache folder, named by the config's fingerprint, is in the dataset's attributes too)."""
+    ids = sorted(o.episode_id for o in outcomes)
+    return hashlib.sha256(json.dumps([CACHE_VERSION, [[e, records[e]["sha256"]] for e in ids]]).encode()).hexdigest()
 
 
 def _drop_stale(out_dir: Path, written: list[DatasetSummary]) -> None:
