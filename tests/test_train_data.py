@@ -30,7 +30,7 @@ from trainer.data import (
 )
 from trainer.data.augment import adjust, decode_jpeg
 from trainer.data.normalize import Range
-from trainer.data.samples import Poses, action_chunks, sample_starts, state_rows
+from trainer.data.samples import STARTS_BLOCK, Poses, action_chunks, sample_starts, state_rows
 from trainer.process import dataset as writer
 
 TA = 48
@@ -122,6 +122,19 @@ def test_action_chunk_is_the_composition_of_absolute_poses(stores):
         np.testing.assert_allclose(chunk, _scipy_chunk(ee, joints, int(t), last), atol=2e-5)
     # The first step's joints are the stored per-step action's (that part is never clipped).
     np.testing.assert_array_equal(chunks[:, 0, 9:], buf.array("action")[picks, 9:])
+
+
+def test_sample_starts_of_a_large_dataset_are_those_of_the_definition():
+    """Over several of its blocks: a valid step is a start when its chunk holds at least one real step."""
+    rng = np.random.default_rng(3)
+    ends = np.cumsum(rng.integers(20, 400, 700))  # ~150k steps, over two blocks
+    valid = rng.random(int(ends[-1])) > 0.3
+    for a, b in zip(np.concatenate([[0], ends[:-1]])[::7], ends[::7]):  # long invalid runs too
+        valid[a + (b - a) // 2 : b] = False
+    got = sample_starts(valid, ends, TA)
+    last = np.repeat(ends - 1, np.diff(np.concatenate([[0], ends])))
+    want = [t for t in np.flatnonzero(valid) if valid[t + 1 : min(t + TA, int(last[t])) + 1].any()]
+    assert len(valid) > 2 * STARTS_BLOCK and got.tolist() == want
 
 
 def test_chunks_are_padded_and_masked_at_episode_ends(stores):

@@ -18,6 +18,8 @@ import numpy as np
 
 from trainer.process.representation import rot6d, rot6d_to_matrix
 
+STARTS_BLOCK = 65536  # starts checked at once by sample_starts (bounds its index to ~block * Ta ints)
+
 
 class Poses:
     """A dataset's per-step EE poses and joints, per hand: p (N, S, 3), R (N, S, 3, 3), joints (N, S, J)."""
@@ -61,8 +63,12 @@ def sample_starts(valid: np.ndarray, episode_ends: np.ndarray, horizon: int,
     if not len(steps):
         return steps.astype(np.int64)
     # Any real step will do: a start whose next step is invalid may have real ones later in its chunk.
-    _, mask = chunk_targets(steps, valid, episode_ends, horizon)
-    return steps[mask.any(axis=1)].astype(np.int64)
+    # In blocks: the (n, Ta) index of a whole dataset at once is ~1 GB at a million steps.
+    keep = np.zeros(len(steps), bool)
+    for i in range(0, len(steps), STARTS_BLOCK):
+        _, mask = chunk_targets(steps[i:i + STARTS_BLOCK], valid, episode_ends, horizon)
+        keep[i:i + STARTS_BLOCK] = mask.any(axis=1)
+    return steps[keep].astype(np.int64)
 
 
 def _compose(poses: Poses, starts: np.ndarray, idx: np.ndarray) -> np.ndarray:
