@@ -96,20 +96,64 @@ def test_a_reader_and_its_workers_keep_their_build_through_rebuilds(generations,
     fresh.close()
 
 
-def test_a_folder_from_before_builds_is_replaced_by_the_link(generations, tmp_path):
+def test_a_folder_from_before_builds_becomes_the_oldest_build(generations, tmp_path):
+    """A plain folder where the link goes (an older version's dataset, or a copy) is read as it is;
+    the next rebuild moves it among the builds, where it stays while read. Its readers' paths then
+    name the new build, so they stop with one line instead of reading other frames."""
     (first, second, _), frames = generations
     path = tmp_path / "human-right.zarr"
     write_dataset(path, first, ProcessConfig())
-    real = tmp_path / "copied.zarr"
-    real.mkdir()
-    shutil.copytree(dataset_builds.current(path), real, dirs_exist_ok=True)
+    shutil.copytree(dataset_builds.current(path), tmp_path / "copied.zarr")
     path.unlink()
-    real.rename(path)  # a real folder where the link goes, as an older version or a copy leaves it
+    (tmp_path / "copied.zarr").rename(path)
     old = ReplayBuffer(path)
-    assert old.build == path.resolve() and old.n_episodes == 2
+    assert old.build == path and old.n_episodes == 2
+    state = pickle.dumps(old)
     write_dataset(path, second, ProcessConfig())
     assert path.is_symlink() and frames_back(path) == {o.episode_id: frames[o.episode_id] for o in second}
+    legacy = [b for b in dataset_builds.builds_of(path) if b != dataset_builds.current(path).resolve()]
+    assert len(legacy) == 1 and ".00000000T000000Z-" in legacy[0].name  # kept: `old` holds it
+    with pytest.raises(replay.DataError, match="replaced by a rebuild while it read it; start the run again"):
+        old.image(CAMERAS[1], 0)  # a chunk not mapped before
+    with pytest.raises(replay.DataError, match="replaced by a rebuild"):
+        pickle.loads(state)  # a worker started now
     old.close()
+    write_dataset(path, second, ProcessConfig(), frames_key=None)
+    assert len(dataset_builds.builds_of(path)) == 1
+
+
+def test_a_build_being_written_is_never_pruned(generations, tmp_path):
+    (first, second, _), _ = generations
+    path = tmp_path / "human-right.zarr"
+    writing = dataset_builds.new_build(path)  # another writer's, half-way
+    write_dataset(path, first, ProcessConfig())
+    write_dataset(path, second, ProcessConfig())
+    assert writing.folder.is_dir() and writing.folder in dataset_builds.builds_of(path)
+    writing.abandon()
+    assert not writing.folder.exists() and not dataset_builds.lock_of(writing.folder).exists()
+
+
+def test_a_training_run_reads_one_build_in_its_split_and_loaders(generations, tmp_path):
+    """pin_datasets, as `dexwild train` calls it first: the held-out split, the loaders and their
+    workers all read the build it pinned, though a rebuild comes between them."""
+    from trainer.data.loader import DataConfig, DatasetSpec, open_datasets
+    from trainer.train.ddp import Dist
+    from trainer.train.loop import pin_datasets
+    from trainer.train.validate import split_episodes
+
+    (first, second, _), _ = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    data, pins = pin_datasets(DataConfig(datasets=[DatasetSpec(path)], num_workers=0), Dist())
+    write_dataset(path, second, ProcessConfig())  # an episode that sorts first: all indices shift
+    split = split_episodes(data, 0.5)
+    buffers = open_datasets(split.train)[0]
+    assert split.train.datasets[0].episodes == [0] and split.held_out[0][1].episodes == [1]
+    assert buffers[0].build == pins[0].build and buffers[0].attrs["episode_ids"] == sorted(o.episode_id for o in first)
+    assert pickle.loads(pickle.dumps(buffers[0])).build == pins[0].build
+    assert ReplayBuffer(path).n_episodes == 3  # a new run gets the new build
+    for b in (*buffers, *pins):
+        b.close()
 
 
 def test_a_dataset_no_episode_fills_is_removed_but_a_held_build_waits(generations, tmp_path):

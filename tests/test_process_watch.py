@@ -128,7 +128,8 @@ def assert_same_datasets(got: Path, want: Path) -> None:
     assert names == sorted(p.name for p in want.glob("*.zarr")) and names, (names, list(want.iterdir()))
     assert not [p.name for p in got.iterdir() if not p.name.endswith(".zarr") and p.name != ".builds"]  # no side names left
     # and of the builds, only those the links name (nobody reads the older ones here)
-    assert sorted(b.name for b in (got / ".builds").iterdir()) == sorted(os.readlink(got / n).split("/")[-1] for n in names)
+    builds = sorted(b.name for b in (got / ".builds").iterdir() if not b.name.endswith(".lock"))
+    assert builds == sorted(os.readlink(got / n).split("/")[-1] for n in names)
     for name in names:
         (attrs_g, arrays_g), (attrs_w, arrays_w) = contents(got / name), contents(want / name)
         assert attrs_g == attrs_w

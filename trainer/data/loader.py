@@ -36,6 +36,9 @@ class DatasetSpec:
     embodiment: Literal["human", "robot"] | None = None  # None: the dataset's own; given: must match it
     weight: float = 1.0  # share inside its embodiment (robot vs human by summed weights); 0: not drawn
     episodes: list[int] | None = None  # episode indices to use (e.g. the training split); None: all
+    # The build of `path` to read (docs/FORMAT.md, "Builds"): a training run sets it once, so that its
+    # split, loaders, workers and ranks all read one build; None: the one `path` names when opened.
+    build: Path | None = None
 
     def __post_init__(self) -> None:
         self.path = Path(self.path)
@@ -164,7 +167,7 @@ def _check_compatible(buffers: list[ReplayBuffer], embodiments: list[str], camer
 def open_datasets(config: DataConfig) -> tuple[list[ReplayBuffer], list[str], list[np.ndarray], list[str]]:
     """The datasets' buffers, embodiments, valid sample starts and the cameras used; DataError if any
     is missing, is not a dexwild dataset, disagrees with another or has no valid samples."""
-    buffers = [ReplayBuffer(s.path) for s in config.datasets]
+    buffers = [ReplayBuffer(s.path, s.build) for s in config.datasets]
     embodiments = []
     for spec, b in zip(config.datasets, buffers):
         if b.embodiment not in (HUMAN, ROBOT):

@@ -10,13 +10,14 @@ arrays and read-only maps are plain memory, shared copy-on-write).
 
 A buffer reads one build of its dataset to the end: `dexwild process` (and its watcher) writes each
 build into a folder of its own and points `<name>.zarr` at it (trainer/process/dataset_builds.py).
-Opening resolves the link once and holds a shared flock on that build's folder, which the writer
+Opening resolves the link once and holds a shared flock on that build's lock file, which the writer
 respects: it removes an old build only when nobody holds it. Workers open the same build, never a
 newer one the link names by then.
 """
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import os
 from pathlib import Path
@@ -31,6 +32,7 @@ FORMAT = "dexwild-dataset"
 VERSION = 1
 STEP_ARRAYS = ("ee_pose", "hand_joints", "state", "valid")
 BUILDS = ".builds"  # the writer's folder of builds (trainer/process/dataset_builds.py)
+LOCK = ".lock"  # <build>.lock beside each build: readers flock it shared, the writer exclusive to remove the build
 
 
 class DataError(Exception):
@@ -47,8 +49,9 @@ def _zarr_json(folder: Path) -> dict[str, Any] | None:
 class _Blob:
     """Byte ranges of one `images/<camera>/data` array (uint8, 1-D)."""
 
-    def __init__(self, folder: Path, array: Any) -> None:
+    def __init__(self, folder: Path, array: Any, check: Any = lambda: None) -> None:
         self.array = array  # zarr array, the fallback (reads whole chunks)
+        self.check = check  # raises when the folder is no longer the one opened
         self.maps: dict[int, np.ndarray] = {}
         self.chunk, self.keyfmt = 0, None
         meta = _zarr_json(folder)
@@ -63,6 +66,7 @@ class _Blob:
     def _map(self, k: int) -> np.ndarray | None:
         if k not in self.maps:
             path = self.keyfmt.format(k)  # type: ignore[union-attr]
+            self.check()
             if not os.path.exists(path):  # a missing chunk is the fill value: let zarr say so
                 return None
             self.maps[k] = np.memmap(path, dtype=np.uint8, mode="r")
@@ -83,19 +87,50 @@ class _Blob:
         return parts[0] if len(parts) == 1 else np.concatenate(parts)  # a JPEG across two chunks: copied
 
 
+class _Gone(Exception):
+    """The build is gone (removed by the writer, or being removed as we looked)."""
+
+
 def _hold(build: Path, whole: bool = True) -> int | None:
-    """A shared flock on a build's folder (the writer leaves the folder alone while it is held);
-    the descriptor, or None when the folder is gone (or, `whole`, emptied by the writer before the
-    lock was ours)."""
+    """A shared flock on the build's lock file (the writer removes no build whose lock is held): the
+    descriptor, or None where no lock can be had (a read-only folder without a lock file, a file
+    system without flock): then the build is read unprotected. _Gone when the build is gone (or,
+    `whole`, emptied by the writer before the lock was ours)."""
+    lock = build.with_name(build.name + LOCK)
     try:
-        fd = os.open(build, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    except (FileNotFoundError, NotADirectoryError):
-        return None
-    fcntl.flock(fd, fcntl.LOCK_SH)  # waits only while the writer is removing this very build
+        fd: int | None = os.open(lock, os.O_RDONLY | os.O_CLOEXEC | (0 if lock.exists() else os.O_CREAT), 0o644)
+    except FileNotFoundError:
+        raise _Gone from None
+    except OSError:
+        fd = None
+    if fd is not None:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH)  # waits only while the writer is removing this very build
+        except OSError:
+            os.close(fd)
+            fd = None
     if whole and not (build / "zarr.json").exists():
-        os.close(fd)
-        return None
+        if fd is not None:
+            os.close(fd)
+        raise _Gone
     return fd
+
+
+def _ident(folder: Path) -> tuple[int, int]:
+    st = os.stat(folder)
+    return st.st_dev, st.st_ino
+
+
+def _still_opened(path: Path, build: Path, ident: tuple[int, int]) -> None:
+    """DataError unless `build` is still the folder opened (a build never moves; a plain folder from
+    before builds is moved into .builds by the next rebuild, and its path then names another build)."""
+    try:
+        same = _ident(build) == ident
+    except OSError:
+        same = False
+    if not same:
+        raise DataError(f"{path}: the dataset folder this run opened was replaced by a rebuild while it read it; "
+                        f"start the run again")
 
 
 def _pin(path: Path) -> tuple[Path, int | None]:
@@ -103,9 +138,10 @@ def _pin(path: Path) -> tuple[Path, int | None]:
     A plain folder (a copied dataset, or one from before builds) is simply itself."""
     for _ in range(10):
         build = Path(os.path.realpath(path))
-        fd = _hold(build, whole=path.is_symlink())
-        if fd is not None:
-            return build, fd
+        try:
+            return build, _hold(build, whole=path.is_symlink())
+        except _Gone:
+            continue
     raise DataError(f"{path}: the dataset was replaced ten times while it was being opened; open it again")
 
 
@@ -115,23 +151,41 @@ class ReplayBuffer:
     Raises DataError (one line) for a missing path or a store that is not a dexwild dataset.
     """
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], build: str | os.PathLike[str] | None = None) -> None:
+        """`build`: read that build of the dataset (one a caller opened before), not the current one."""
         self.path = Path(path)
         self._fd: int | None = None
+        if build is not None:
+            self.build = Path(build)
+            self._fd = self._hold_again()
+            self._id = _ident(self.build)
+            self.attrs = self._read_attrs()
+            self._reset()
+            return
         if not self.path.exists():
             raise DataError(f"dataset not found: {self.path} (give the path of a .zarr store that `dexwild process` wrote)")
         if not self.path.is_dir():
             raise DataError(f"{self.path} is not a dexwild dataset: no zarr group there (expected a .zarr store "
                             f"that `dexwild process` wrote)")
         self.build, self._fd = _pin(self.path)  # the folder read from here on, whatever the link says later
+        self._id = _ident(self.build)  # a plain folder can be moved away (replaced by a link): noticed
         self.attrs = self._read_attrs()
         self._reset()
 
+    def _hold_again(self) -> int | None:
+        try:
+            return _hold(self.build)
+        except _Gone:
+            raise DataError(f"{self.path}: the build this run opened ({self.build.name}) is gone; start the run again") from None
+
+    def _check(self) -> None:
+        _still_opened(self.path, self.build, self._id)
+
     def close(self) -> None:
         """Let the writer remove this build once it is not the current one (also at exit)."""
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
+        fd, self._fd = getattr(self, "_fd", None), None  # also for a buffer whose unpickling failed
+        if fd is not None:
+            os.close(fd)
 
     def __del__(self) -> None:
         self.close()
@@ -163,13 +217,12 @@ class ReplayBuffer:
         self._offsets: dict[str, np.ndarray] = {}
 
     def __getstate__(self) -> dict[str, Any]:
-        return {"path": self.path, "build": self.build, "attrs": self.attrs}  # workers open their own handles
+        return {"path": self.path, "build": self.build, "id": self._id, "attrs": self.attrs}  # workers open their own handles
 
     def __setstate__(self, state: dict[str, Any]) -> None:
-        self.path, self.build, self.attrs = state["path"], state["build"], state["attrs"]
-        self._fd = _hold(self.build)  # the same build as the parent's, which holds it too
-        if self._fd is None:
-            raise DataError(f"{self.path}: the build this run opened ({self.build.name}) is gone; start the run again")
+        self.path, self.build, self._id, self.attrs = state["path"], state["build"], state["id"], state["attrs"]
+        self._fd = self._hold_again()  # the same build as the parent's, which holds it too
+        self._check()
         self._reset()
 
     @property
@@ -177,6 +230,7 @@ class ReplayBuffer:
         if self._pid != os.getpid():  # forked: zarr's handles belong to the parent
             self._pid, self._root, self._blobs = os.getpid(), None, {}
         if self._root is None:
+            self._check()
             self._root = zarr.open_group(str(self.build), mode="r")
         return self._root
 
@@ -256,7 +310,8 @@ class ReplayBuffer:
         if camera not in self._blobs:
             if camera not in self.cameras:
                 raise DataError(f"{self.path}: no camera {camera!r} (it has {', '.join(self.cameras)})")
-            self._blobs[camera] = _Blob(self.build / "images" / camera / "data", self._node(f"images/{camera}/data"))
+            self._blobs[camera] = _Blob(self.build / "images" / camera / "data", self._node(f"images/{camera}/data"),
+                                        functools.partial(_still_opened, self.path, self.build, self._id))
             if camera not in self._offsets:
                 self._offsets[camera] = np.asarray(self._node(f"images/{camera}/offsets")[:], np.int64)
         off = self._offsets[camera]

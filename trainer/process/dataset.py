@@ -10,7 +10,6 @@ Everything is written with normalization statistics. Layout: docs/FORMAT.md, "Tr
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -188,9 +187,9 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
     # A build of its own, swapped in by replacing the link at `path`: a reader, or a run killed at
     # any point, never finds a half-written dataset there, and a training run keeps reading the
     # build it opened (trainer/process/dataset_builds.py).
-    tmp, final = new_build(path)
+    build = new_build(path)
     try:
-        root = zarr.open_group(str(tmp), mode="w")
+        root = zarr.open_group(str(build.folder), mode="w")
         grp = root.require_group("data")
         for k, arr in data.items():
             grp.create_array(k, data=arr, chunks=(ROWS_PER_CHUNK,) + arr.shape[1:])
@@ -201,9 +200,9 @@ def write_dataset(path: Path, outcomes: list[EpisodeOutcome], config: ProcessCon
             _write_camera(group.require_group(c), outcomes, c, images)
         root.attrs.update(attrs)
     except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)  # a half-written build of ours: never a reader's
+        build.abandon()
         raise
-    publish(path, tmp, final)
+    publish(path, build)
     return summary
 
 

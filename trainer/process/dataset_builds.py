@@ -5,49 +5,112 @@
 in by replacing the link (one rename: a reader finds the old build or the new one, never half of
 either). A training run opens the build the link names and reads it to the end however often the
 watcher rebuilds meanwhile (trainer/data/replay.py): each reader holds a shared flock on its build's
-folder, and an older build is removed only when an exclusive flock on it succeeds, that is, when
-nobody reads it; otherwise the next build tries again. Disk use grows only while old readers live.
+lock file (`<build>.lock`, beside it: a regular file, as NFS locks files only, and outside the zarr
+group, which would warn about it), and an older build is removed only when an exclusive flock on it
+succeeds, that is, when nobody reads it; otherwise the next build tries again. A build being
+written holds its own lock, so that no prune takes it half-written. Disk use grows only while old readers live.
 """
 from __future__ import annotations
 
 import fcntl
+import logging
 import os
 import re
 import secrets
 import shutil
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
-BUILDS = ".builds"  # the reader's constant too (trainer/data/replay.py; tests check they agree)
+from contract.manifest import fsync_dir
+
+BUILDS = ".builds"  # the reader's constants too (trainer/data/replay.py; tests check they agree)
+LOCK = ".lock"  # <build>.lock beside each build: readers flock it shared; removing the build takes it exclusive
 WRITING = ".writing"
+_BUILD_ID = r"\d{8}T\d{6}Z-[0-9a-f]{6}"
+_LEGACY_ID = "00000000T000000Z-"  # a folder from before builds, moved in as the oldest build
+
+log = logging.getLogger(__name__)
 
 
-def new_build(path: Path) -> tuple[Path, Path]:
-    """(folder to write the build into, the name it gets when finished) for the dataset at `path`."""
+@dataclass
+class NewBuild:
+    """A build being written: `folder` (…<id>.zarr.writing) under an exclusive lock of its own, so
+    that no prune removes it half-written, and the name `final` it gets when published."""
+
+    folder: Path
+    final: Path
+    _fd: int
+
+    def abandon(self) -> None:
+        """Remove the half-written folder (a failed write: never a reader's)."""
+        shutil.rmtree(self.folder, ignore_errors=True)
+        lock_of(self.folder).unlink(missing_ok=True)
+        self._release()
+
+    def _release(self) -> None:
+        if self._fd >= 0:
+            os.close(self._fd)
+            self._fd = -1
+
+
+def new_build(path: Path) -> NewBuild:
+    """A fresh build folder of the dataset at `path`, locked while it is written."""
     builds = path.parent / BUILDS
     builds.mkdir(parents=True, exist_ok=True)
     build_id = f"{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}-{secrets.token_hex(3)}"
-    final = builds / f"{path.name.removesuffix('.zarr')}.{build_id}.zarr"
-    return final.with_name(final.name + WRITING), final
+    final = builds / f"{_stem(path)}.{build_id}.zarr"
+    folder = final.with_name(final.name + WRITING)
+    folder.mkdir()
+    fd = os.open(lock_of(folder), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+    except OSError:  # a file system without flock: nothing to guard against there but ourselves
+        pass
+    return NewBuild(folder, final, fd)
 
 
-def publish(path: Path, written: Path, final: Path) -> None:
-    """The finished build `written` renamed to `final` and made the one `path` names; then the
-    dataset's older builds that nobody reads are removed."""
-    written.rename(final)
+def publish(path: Path, build: NewBuild) -> None:
+    """The finished build made durable, renamed to its final name and made the one `path` names;
+    then the dataset's older builds that nobody reads are removed. A run that keeps a build trusts
+    what it holds (dataset.py `_same_build`), so it is on disk before anything names it."""
+    _fsync_tree(build.folder)
+    lock_of(build.folder).rename(lock_of(build.final))  # still held: no prune takes the build meanwhile
+    build.folder.rename(build.final)
+    fsync_dir(build.final.parent)
     link = path.with_name(path.name + ".link")
     link.unlink(missing_ok=True)
-    os.symlink(os.path.relpath(final, path.parent), link)
-    if path.is_dir() and not path.is_symlink():  # a dataset from before builds had folders: one rename away
-        old = path.with_name(path.name + ".old")
-        if old.exists():
-            shutil.rmtree(old)
-        path.rename(old)
-        os.replace(link, path)
-        shutil.rmtree(old, ignore_errors=True)
-    else:
-        os.replace(link, path)
+    os.symlink(os.path.relpath(build.final, path.parent), link)
+    if path.is_dir() and not path.is_symlink():  # a dataset from before builds: the oldest build now
+        legacy = build.final.parent / f"{_stem(path)}.{_LEGACY_ID}{secrets.token_hex(3)}.zarr"
+        if lock_of(path).exists():  # its readers' lock goes with it
+            lock_of(path).rename(lock_of(legacy))
+        path.rename(legacy)
+    os.replace(link, path)
+    fsync_dir(path.parent)
+    build._release()
     prune(path)
+
+
+def lock_of(build: Path) -> Path:
+    """The lock file of a build (or of a plain dataset folder): beside it, as zarr lists every file
+    inside a group and warns about strangers."""
+    return build.with_name(build.name + LOCK)
+
+
+def _stem(path: Path) -> str:
+    return path.name.removesuffix(".zarr")
+
+
+def _fsync_tree(folder: Path) -> None:
+    for top, _, files in os.walk(folder):
+        for name in files:
+            fd = os.open(os.path.join(top, name), os.O_RDONLY | os.O_CLOEXEC)
+            try:
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        fsync_dir(Path(top))
 
 
 def builds_of(path: Path) -> list[Path]:
@@ -55,7 +118,7 @@ def builds_of(path: Path) -> list[Path]:
     builds = path.parent / BUILDS
     if not builds.is_dir():
         return []
-    name = re.compile(re.escape(path.name.removesuffix(".zarr")) + r"\.\d{8}T\d{6}Z-[0-9a-f]{6}\.zarr(\.writing)?")
+    name = re.compile(re.escape(_stem(path)) + rf"\.{_BUILD_ID}\.zarr(\{WRITING})?")
     return sorted(b for b in builds.iterdir() if name.fullmatch(b.name))
 
 
@@ -94,29 +157,44 @@ def remove_stale(out_dir: Path, keep: set[str]) -> dict[str, int]:
             elif p.is_dir():
                 shutil.rmtree(p)
     builds = out_dir / BUILDS
-    stems = {b.name.split(".")[0] for b in builds.iterdir()} if builds.is_dir() else set()
+    named = re.compile(rf"(.+)\.{_BUILD_ID}\.zarr(\{WRITING})?")
+    stems = {m.group(1) for b in builds.iterdir() if (m := named.fullmatch(b.name))} if builds.is_dir() else set()
     for stem in sorted(stems):
         path = out_dir / f"{stem}.zarr"
         kept = prune(path, keep_current=path.name in keep)
         if kept:
             held[path.name] = len(kept)
+    if builds.is_dir():
+        for f in builds.glob(f"*{LOCK}"):  # a lock whose build is gone (a reader looked as it went)
+            if not f.with_name(f.name.removesuffix(LOCK)).exists():
+                f.unlink(missing_ok=True)
     if builds.is_dir() and not any(builds.iterdir()):
         builds.rmdir()  # no dataset left: the store's datasets folder is empty again
     return held
 
 
 def _remove_unless_read(build: Path) -> bool:
-    """rmtree(build) under an exclusive flock on it; False (left alone) while a reader holds it."""
-    try:
-        fd = os.open(build, os.O_RDONLY | os.O_DIRECTORY | os.O_CLOEXEC)
-    except FileNotFoundError:
+    """rmtree(build) under an exclusive flock on its lock file, then the lock file; False (left
+    alone) while a reader or its writer holds it, or where no lock can be had (kept rather than
+    risk a reader's build)."""
+    if not build.exists():
+        lock_of(build).unlink(missing_ok=True)
         return True
+    try:
+        fd = os.open(lock_of(build), os.O_RDWR | os.O_CREAT | os.O_CLOEXEC, 0o644)
+    except OSError as e:
+        log.warning("%s: cannot open its lock file (%s); kept", build, e.strerror or e)
+        return False
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             return False
+        except OSError as e:
+            log.warning("%s: this file system gives no flock (%s); old builds are kept", build, e.strerror or e)
+            return False
         shutil.rmtree(build, ignore_errors=True)
+        lock_of(build).unlink(missing_ok=True)  # a reader that opens it now finds no build and looks again
         return True
     finally:
         os.close(fd)

@@ -15,14 +15,14 @@ import random
 import sys
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
-from trainer.data import DataError, Normalizer, make_loader
+from trainer.data import DataConfig, DataError, Normalizer, ReplayBuffer, make_loader
 from trainer.policy import PolicyShapes, build_policy, config_to_dict
 from trainer.train import ddp
 from trainer.train.checkpoint import (
@@ -127,11 +127,29 @@ def train(config: TrainConfig, *, resume: bool = False, max_steps: int | None = 
     say = log or (lambda s: print(s, file=sys.stderr, flush=True))
     d = ddp.setup(config.device)
     threads = torch.get_num_threads()
+    pins: list[ReplayBuffer] = []
     try:
-        return _train(config, d, resume, max_steps, say if d.main else (lambda s: None))
+        data, pins = pin_datasets(config.data, d)
+        return _train(replace(config, data=data), d, resume, max_steps, say if d.main else (lambda s: None))
     finally:
+        for b in pins:
+            b.close()
         torch.set_num_threads(threads)  # the caller's setting back (tests, notebooks)
         ddp.teardown(d)
+
+
+def pin_datasets(data: DataConfig, d: ddp.Dist) -> tuple[DataConfig, list[ReplayBuffer]]:
+    """The data config with each dataset's current build, rank 0's for every rank, and the buffers
+    that hold those builds for the run: the split, the training and validation loaders and their
+    workers then read the same builds, however often `dexwild process --watch` rebuilds meanwhile."""
+    mine = [ReplayBuffer(s.path, s.build) for s in data.datasets]
+    builds = ddp.gather([b.build for b in mine], d)[0]
+    if [b.build for b in mine] != builds:  # a rebuild between rank 0's look and ours: rank 0's
+        for b in mine:
+            b.close()
+        mine = [ReplayBuffer(s.path, b) for s, b in zip(data.datasets, builds)]
+    specs = [replace(s, build=b) for s, b in zip(data.datasets, builds)]
+    return replace(data, datasets=specs), mine
 
 
 def _train(config: TrainConfig, d: ddp.Dist, resume: bool, max_steps: int | None,

@@ -37,7 +37,7 @@ def split_episodes(data: DataConfig, holdout: float) -> Split:
     """Training config without the held-out episodes, and the held-out specs; DataError for a bad path."""
     train_specs, held = [], []
     for i, spec in enumerate(data.datasets):
-        episodes = spec.episodes if spec.episodes is not None else list(range(ReplayBuffer(spec.path).n_episodes))
+        episodes = spec.episodes if spec.episodes is not None else list(range(ReplayBuffer(spec.path, spec.build).n_episodes))
         n_out = min(max(1, math.floor(len(episodes) * holdout + 0.5)), len(episodes) - 1) if holdout > 0 else 0
         keep, out = episodes[: len(episodes) - n_out], episodes[len(episodes) - n_out:]
         train_specs.append(dataclasses.replace(spec, episodes=keep if n_out else spec.episodes))
