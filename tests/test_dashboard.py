@@ -14,6 +14,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections import Counter
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -459,3 +460,38 @@ def test_an_episode_the_pipeline_could_not_process_shows_why(tmp_path, mark):
         runner._save(work, getattr(cache_marks, mark.upper()), EpisodeOutcome(ep.episode_id, REJECTED, [why]), {})
         [line] = server.ingest.dashboard.gather().episodes
     assert (line.episode_id, line.result, line.reasons) == (ep.episode_id, "rejected", [why])
+
+
+def test_the_dashboards_aggregates_agree_with_the_rows(tmp_path):
+    """What a page view asks of the database in SQL (newest job per episode, counts, the newest
+    errors) equals what reading every row would say."""
+    from trainer.ingest.jobs import EpisodeRecord
+
+    db = IngestDB(tmp_path)
+    try:
+        for i in range(30):
+            state = ("stored", "rejected", "deleted")[i % 3]
+            db.set_episode(EpisodeRecord(f"ep-{i:02d}", state, "a" * 64, 10, f"why {i}" if state == "rejected" else "",
+                                         "", "", "c", "l", "t", "dev", 1000.0 + i), job_kind="process")
+        for _ in range(3):  # more attempts and jobs, some failing, some retried with their reason
+            for job in db.claim_all():
+                n = int(job.episode_id[3:])
+                if n % 4 == 0:
+                    db.finish(job.job_id, f"boom {n}")
+                elif n % 4 == 1:
+                    db.retry(job.job_id, f"again {n}")
+                else:
+                    db.finish(job.job_id)
+        db.set_episode(EpisodeRecord("ep-05", "stored", "a" * 64, 10, "", "", "", "c", "l", "t", "dev", 2000.0), job_kind="remove")
+        jobs = db.jobs()
+        newest = {}
+        for j in jobs:
+            newest[j.episode_id] = j
+        assert db.latest_jobs() == newest and db.latest_jobs()["ep-05"].kind == "remove"
+        assert db.job_counts() == dict(Counter(j.state for j in jobs))
+        assert db.episode_counts() == dict(Counter(r.state for s in ("stored", "rejected", "deleted") for r in db.episodes(s)))
+        errors = sorted((j for j in jobs if j.error or j.state == "failed"), key=lambda j: (-j.updated_unix, -j.job_id))[:5]
+        assert [j.job_id for j in db.job_errors(5)] == [j.job_id for j in errors] and errors
+        assert [r.episode_id for r in db.recent_episodes("rejected", 3)] == ["ep-28", "ep-25", "ep-22"]
+    finally:
+        db.close()

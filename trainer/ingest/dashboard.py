@@ -35,7 +35,7 @@ from contract.manifest import ManifestError, manifest_path, read_manifest
 from contract.names import UnsafeName, check_name, inside
 from trainer.ingest.config import ViewerEntry
 from trainer.ingest.dashboard_page import DashboardData, EpisodeLine, ErrorLine, Group, render
-from trainer.ingest.jobs import IngestDB, Job
+from trainer.ingest.jobs import IngestDB
 from trainer.process.cache_marks import NOT_FRESH, WORK
 from trainer.ingest.uploads import UploadTable
 
@@ -180,10 +180,7 @@ class Dashboard:
     def _gather(self) -> DashboardData:
         now = time.time()
         work = self._work_listings()
-        jobs = self.db.jobs()
-        latest: dict[str, Job] = {}
-        for j in jobs:
-            latest[j.episode_id] = j  # ordered by job_id: the last one is the newest
+        latest = self.db.latest_jobs()
         errors: list[ErrorLine] = []
         lines: list[EpisodeLine] = []
         for rec in self.db.episodes("stored"):
@@ -213,20 +210,19 @@ class Dashboard:
                 by[k].setdefault(label, Group(label)).add(e)
         groups = {k: sorted(v.values(), key=lambda g: (-g.episodes, g.label)) for k, v in by.items()}
         groups["day"].sort(key=lambda g: g.label, reverse=True)  # newest day first
-        states = Counter({s: len(self.db.episodes(s)) for s in ("stored", "rejected", "deleted")})
-        for rec in self.db.episodes("rejected"):
+        counts = self.db.episode_counts()
+        states = Counter({s: counts.get(s, 0) for s in ("stored", "rejected", "deleted")})
+        for rec in self.db.recent_episodes("rejected", MAX_ERRORS):
             errors.append(ErrorLine(rec.updated_unix, "upload rejected", rec.episode_id, rec.reason))
-        for j in jobs:
-            if j.error or j.state == "failed":
-                errors.append(ErrorLine(j.updated_unix, f"{j.kind} job {j.state}", j.episode_id,
-                                        j.error or "(no error text)"))
+        for j in self.db.job_errors(MAX_ERRORS):
+            errors.append(ErrorLine(j.updated_unix, f"{j.kind} job {j.state}", j.episode_id, j.error or "(no error text)"))
         errors.sort(key=lambda x: -x.unix)
         # Lazy: the pipeline's modules are heavy, and only this part of the page needs one.
         from trainer.process.report_data import reason_category
 
         reasons = Counter(reason_category(r) for e in lines if e.result == "rejected" for r in e.reasons)
         report = self.root / REPORT_DIR / REPORT_PAGE
-        return DashboardData(now, lines, total, groups, states, Counter(j.state for j in jobs),
+        return DashboardData(now, lines, total, groups, states, Counter(self.db.job_counts()),
                              errors[:MAX_ERRORS], self._uploads(), reasons.most_common(),
                              report.stat().st_mtime if report.is_file() else None)
 

@@ -46,6 +46,8 @@ CREATE TABLE IF NOT EXISTS jobs (
     updated_unix REAL NOT NULL
 );
 CREATE INDEX IF NOT EXISTS jobs_by_state ON jobs (state, job_id);
+CREATE INDEX IF NOT EXISTS jobs_by_episode ON jobs (episode_id, job_id);
+CREATE INDEX IF NOT EXISTS episodes_by_state ON episodes (state, updated_unix);
 """
 
 
@@ -132,6 +134,30 @@ class IngestDB:
         if state is None:
             return [Job(*r) for r in self._rows("SELECT * FROM jobs ORDER BY job_id")]
         return [Job(*r) for r in self._rows("SELECT * FROM jobs WHERE state = ? ORDER BY job_id", (state,))]
+
+    # For the dashboard: aggregates in SQL, so that a page view holds the lock (which the event
+    # loop's lookups wait for) for milliseconds, not for a read of every job ever.
+
+    def latest_jobs(self) -> dict[str, Job]:
+        """Each episode's newest job."""
+        rows = self._rows("SELECT j.* FROM jobs j JOIN (SELECT MAX(job_id) AS newest FROM jobs GROUP BY episode_id) n "
+                          "ON j.job_id = n.newest")
+        return {r[1]: Job(*r) for r in rows}
+
+    def job_counts(self) -> dict[str, int]:
+        return dict(self._rows("SELECT state, COUNT(*) FROM jobs GROUP BY state"))
+
+    def episode_counts(self) -> dict[str, int]:
+        return dict(self._rows("SELECT state, COUNT(*) FROM episodes GROUP BY state"))
+
+    def job_errors(self, limit: int) -> list[Job]:
+        """The newest jobs that failed or carry an error from an attempt."""
+        return [Job(*r) for r in self._rows("SELECT * FROM jobs WHERE error != '' OR state = 'failed' "
+                                            "ORDER BY updated_unix DESC, job_id DESC LIMIT ?", (limit,))]
+
+    def recent_episodes(self, state: str, limit: int) -> list[EpisodeRecord]:
+        return [EpisodeRecord(*r) for r in self._rows("SELECT * FROM episodes WHERE state = ? "
+                                                      "ORDER BY updated_unix DESC LIMIT ?", (state, limit))]
 
     def claim(self, kinds: tuple[str, ...] = ("process", "remove")) -> Job | None:
         """The oldest queued job of these kinds, now running (its attempts counted), or None."""

@@ -335,7 +335,8 @@ class IngestServer:
         device = self._device(request, tus=False)
         if isinstance(device, Response):
             return device
-        return JSONResponse(self.book.stored())
+        # Every stored episode, rendered off the loop: at 10,000 episodes it took 0.5 s there.
+        return await self._in_thread(lambda: JSONResponse(self.book.stored()))
 
     def _episode_device(self, request: Request, episode_id: str) -> str | Response:
         """The device asking about an episode by id (an /episodes/<id> route), or the refusal."""
