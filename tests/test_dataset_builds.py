@@ -222,3 +222,26 @@ def test_the_runner_keeps_builds_whose_episodes_did_not_change(generations, tmp_
     build_datasets(out, work, records, ProcessConfig())
     now = {p.name: dataset_builds.current(p) for p in out.glob("*.zarr")}
     assert now["robot-right.zarr"] == links["robot-right.zarr"] and now["human-right.zarr"] != links["human-right.zarr"]
+
+
+def test_a_resume_on_a_rebuilt_dataset_says_so(generations, tmp_path):
+    from trainer.data.loader import DataConfig, DatasetSpec
+    from trainer.policy.config import config_to_dict
+    from trainer.train.ddp import Dist
+    from trainer.train.loop import pin_datasets, rebuilt_since
+
+    (first, second, _), _ = generations
+    path = tmp_path / "human-right.zarr"
+    write_dataset(path, first, ProcessConfig())
+    data, pins = pin_datasets(DataConfig(datasets=[DatasetSpec(path)], num_workers=0), Dist())
+    ckpt = {"config": {"data": config_to_dict(data)}}  # as a checkpoint records the run's config
+    assert rebuilt_since(ckpt, data) == []
+    for b in pins:
+        b.close()
+    write_dataset(path, second, ProcessConfig())
+    again, pins = pin_datasets(DataConfig(datasets=[DatasetSpec(path)], num_workers=0), Dist())
+    lines = rebuilt_since(ckpt, again)
+    assert len(lines) == 1 and lines[0].startswith(f"{path}: rebuilt since the checkpoint (build {data.datasets[0].build.name} then")
+    assert rebuilt_since({"config": {}}, again) == []  # a checkpoint from before builds
+    for b in pins:
+        b.close()

@@ -138,6 +138,19 @@ def train(config: TrainConfig, *, resume: bool = False, max_steps: int | None = 
         ddp.teardown(d)
 
 
+def rebuilt_since(ckpt: dict[str, Any], data: DataConfig) -> list[str]:
+    """One line per dataset whose build is not the one the checkpoint's run read (the checkpoint's
+    config names it): the resumed run reads the current build, so its batches differ from those the
+    first run would have drawn."""
+    try:
+        theirs = [s.get("build") for s in ckpt["config"]["data"]["datasets"]]
+    except (KeyError, TypeError, AttributeError):
+        return []  # a checkpoint from before builds
+    return [f"{s.path}: rebuilt since the checkpoint (build {Path(b).name} then, {s.build.name} now); the run goes on "
+            f"with the new build, so its batches are not those the first run would have drawn"
+            for s, b in zip(data.datasets, theirs) if b and s.build is not None and Path(b) != s.build]
+
+
 def pin_datasets(data: DataConfig, d: ddp.Dist) -> tuple[DataConfig, list[ReplayBuffer]]:
     """The data config with each dataset's current build, rank 0's for every rank, and the buffers
     that hold those builds for the run: the split, the training and validation loaders and their
@@ -207,6 +220,8 @@ def _train(config: TrainConfig, d: ddp.Dist, resume: bool, max_steps: int | None
             say(f"checkpoint has RNG states of {len(rngs)} ranks, this run has {d.world_size}: noise reseeded")
             torch.manual_seed(config.seed * 1000 + d.rank * 7919 + step)
         say(f"resumed from {ckpt_path} at step {step}")
+        for line in rebuilt_since(ckpt, config.data):
+            say(line)
     elif d.rank:
         torch.manual_seed(config.seed + d.rank)  # own noise per rank; the weights are rank 0's (DDP broadcasts)
 
