@@ -98,7 +98,7 @@ def _hold(build: Path, whole: bool = True) -> int | None:
     `whole`, emptied by the writer before the lock was ours)."""
     lock = build.with_name(build.name + LOCK)
     try:
-        fd: int | None = os.open(lock, os.O_RDONLY | os.O_CLOEXEC | (0 if lock.exists() else os.O_CREAT), 0o644)
+        fd: int | None = os.open(lock, os.O_RDONLY | os.O_CREAT | os.O_CLOEXEC, 0o644)  # creates only if missing
     except FileNotFoundError:
         raise _Gone from None
     except OSError:
@@ -158,16 +158,13 @@ class ReplayBuffer:
         if build is not None:
             self.build = Path(build)
             self._fd = self._hold_again()
-            self._id = _ident(self.build)
-            self.attrs = self._read_attrs()
-            self._reset()
-            return
-        if not self.path.exists():
-            raise DataError(f"dataset not found: {self.path} (give the path of a .zarr store that `dexwild process` wrote)")
-        if not self.path.is_dir():
-            raise DataError(f"{self.path} is not a dexwild dataset: no zarr group there (expected a .zarr store "
-                            f"that `dexwild process` wrote)")
-        self.build, self._fd = _pin(self.path)  # the folder read from here on, whatever the link says later
+        else:
+            if not self.path.exists():
+                raise DataError(f"dataset not found: {self.path} (give the path of a .zarr store that `dexwild process` wrote)")
+            if not self.path.is_dir():
+                raise DataError(f"{self.path} is not a dexwild dataset: no zarr group there (expected a .zarr store "
+                                f"that `dexwild process` wrote)")
+            self.build, self._fd = _pin(self.path)  # the folder read from here on, whatever the link says later
         self._id = _ident(self.build)  # a plain folder can be moved away (replaced by a link): noticed
         self.attrs = self._read_attrs()
         self._reset()

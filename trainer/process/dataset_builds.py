@@ -27,7 +27,7 @@ from contract.manifest import fsync_dir
 BUILDS = ".builds"  # the reader's constants too (trainer/data/replay.py; tests check they agree)
 LOCK = ".lock"  # <build>.lock beside each build: readers flock it shared; removing the build takes it exclusive
 WRITING = ".writing"
-_BUILD_ID = r"\d{8}T\d{6}Z-[0-9a-f]{6}"
+_BUILD_NAME = re.compile(r"(.+)\.\d{8}T\d{6}Z-[0-9a-f]{6}\.zarr(\.writing)?")  # <stem>.<build id>.zarr[.writing]
 _LEGACY_ID = "00000000T000000Z-"  # a folder from before builds, moved in as the oldest build
 
 log = logging.getLogger(__name__)
@@ -118,8 +118,7 @@ def builds_of(path: Path) -> list[Path]:
     builds = path.parent / BUILDS
     if not builds.is_dir():
         return []
-    name = re.compile(re.escape(_stem(path)) + rf"\.{_BUILD_ID}\.zarr(\{WRITING})?")
-    return sorted(b for b in builds.iterdir() if name.fullmatch(b.name))
+    return sorted(b for b in builds.iterdir() if (m := _BUILD_NAME.fullmatch(b.name)) and m.group(1) == _stem(path))
 
 
 def current(path: Path) -> Path | None:
@@ -146,29 +145,25 @@ def remove_stale(out_dir: Path, keep: set[str]) -> dict[str, int]:
     builds were kept for their readers."""
     held: dict[str, int] = {}
     for p in out_dir.iterdir():
-        if p.name.endswith(".zarr") and p.name not in keep:
-            if p.is_symlink():
-                p.unlink()
-            elif p.is_dir():
-                shutil.rmtree(p)
-        elif ".zarr" in p.name and p.name.endswith((".new", ".old", WRITING, ".link")):
+        ours = p.name.endswith(".zarr") and p.name not in keep
+        left = ".zarr" in p.name and p.name.endswith((".new", ".old", WRITING, ".link"))
+        if ours or left:
             if p.is_symlink() or p.is_file():
                 p.unlink()
             elif p.is_dir():
                 shutil.rmtree(p)
     builds = out_dir / BUILDS
-    named = re.compile(rf"(.+)\.{_BUILD_ID}\.zarr(\{WRITING})?")
-    stems = {m.group(1) for b in builds.iterdir() if (m := named.fullmatch(b.name))} if builds.is_dir() else set()
-    for stem in sorted(stems):
+    if not builds.is_dir():
+        return held
+    for stem in sorted({m.group(1) for b in builds.iterdir() if (m := _BUILD_NAME.fullmatch(b.name))}):
         path = out_dir / f"{stem}.zarr"
         kept = prune(path, keep_current=path.name in keep)
         if kept:
             held[path.name] = len(kept)
-    if builds.is_dir():
-        for f in builds.glob(f"*{LOCK}"):  # a lock whose build is gone (a reader looked as it went)
-            if not f.with_name(f.name.removesuffix(LOCK)).exists():
-                f.unlink(missing_ok=True)
-    if builds.is_dir() and not any(builds.iterdir()):
+    for f in builds.glob(f"*{LOCK}"):  # a lock whose build is gone (a reader looked as it went)
+        if not f.with_name(f.name.removesuffix(LOCK)).exists():
+            f.unlink(missing_ok=True)
+    if not any(builds.iterdir()):
         builds.rmdir()  # no dataset left: the store's datasets folder is empty again
     return held
 
